@@ -1,0 +1,91 @@
+"""The `broncho` command: parses arguments and dispatches to the library. No logic lives here."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _print(result: dict, as_json: bool) -> None:
+  if as_json:
+    print(json.dumps(result))
+  else:
+    for k, v in result.items():
+      print(f"{k}: {v}")
+
+
+def _cmd_demo(args) -> int:
+  from broncho_jax import demo
+  summary = demo.run_demo(args.out, target=args.target)
+  print(json.dumps(summary, indent=2))
+  return 0
+
+
+def _cmd_sim(args) -> int:
+  from broncho_jax.sim import reports
+  if args.sim_cmd == "oracle":
+    result = reports.oracle_report()
+    if args.json:
+      result = {k: result[k] for k in ("reached", "total", "penetrations", "max_generation")}
+    _print(result, args.json)
+  elif args.sim_cmd == "contamination-ssim":
+    result = reports.contamination_ssim(every=args.every)
+    _print({k: result[k] for k in ("ssim_mean", "n")} if args.json else result, args.json)
+  elif args.sim_cmd == "tree":
+    from broncho_jax.sim import airway_gen, mesh_io
+    make = airway_gen.make_porcine_tree if args.species == "porcine" else airway_gen.make_human_tree
+    tree = make(args.seed)
+    if args.out.endswith(".json"):
+      tree.save_json(args.out)
+    else:
+      mesh_io.export_tree_mesh(tree, args.out)
+    print(json.dumps({"branches": len(tree), "max_generation": tree.max_generation(), "out": args.out}))
+  return 0
+
+
+def _cmd_bench(args) -> int:
+  if args.what == "render":
+    from broncho_jax.sim import reports
+    result = reports.render_benchmark(batch=args.batch)
+  else:
+    raise SystemExit(f"unknown benchmark {args.what!r}")
+  print(json.dumps(result))
+  return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+  p = argparse.ArgumentParser(prog="broncho", description=__doc__)
+  sub = p.add_subparsers(dest="cmd", required=True)
+
+  demo = sub.add_parser("demo", help="the whole loop on the default phantom (minutes on a laptop CPU)")
+  demo.add_argument("--out", default="runs/demo", help="output directory (re-running reuses it)")
+  demo.add_argument("--target", default="RB10", help="segment to fly to")
+  demo.set_defaults(fn=_cmd_demo)
+
+  sim = sub.add_parser("sim", help="simulated airway world: trees, oracle, artifacts")
+  sim_sub = sim.add_subparsers(dest="sim_cmd", required=True)
+  o = sim_sub.add_parser("oracle", help="fly the expert oracle to the 17 default phantom targets")
+  o.add_argument("--json", action="store_true")
+  c = sim_sub.add_parser("contamination-ssim", help="mean SSIM, clean vs lens-contaminated views of the same poses")
+  c.add_argument("--json", action="store_true")
+  c.add_argument("--every", type=int, default=4, help="sample every N-th expert pose")
+  t = sim_sub.add_parser("tree", help="write a procedural airway tree (.json, or a mesh .ply/.stl/.obj)")
+  t.add_argument("--species", choices=("human", "porcine"), default="human")
+  t.add_argument("--seed", type=int, default=0)
+  t.add_argument("--out", required=True)
+  sim.set_defaults(fn=_cmd_sim)
+
+  bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
+  bench.add_argument("what", choices=("render",))
+  bench.add_argument("--batch", type=int, default=64)
+  bench.set_defaults(fn=_cmd_bench)
+  return p
+
+
+def main(argv=None) -> int:
+  args = build_parser().parse_args(argv)
+  return args.fn(args)
+
+
+if __name__ == "__main__":
+  sys.exit(main())
