@@ -1,0 +1,198 @@
+"""The simulated bronchoscopy environment: reset to a target, step discrete actions, observe frames.
+
+`BronchoEnv` is the single-scope API the runtime's simulated robot and the data builders use;
+`BatchedEnv` steps many scopes (one per plan) in one jitted call for data generation and evaluation.
+An observation carries the real-style frame, the current virtual subgoal, the pose, the generation of the
+branch holding the tip, the contact flag and the subgoal index: the episode schema of DESIGN.md.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from broncho_jax import actions as A
+from broncho_jax.sim import appearance as appearance_lib
+from broncho_jax.sim import kinematics, oracle as oracle_lib, planner, pose as pose_lib, render
+from broncho_jax.sim.scene import Scene, containing_segment, scale_scene, scene_from_tree
+from broncho_jax.sim.tree import AirwayTree
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+  domain: str = "phantom"
+  render: render.RenderConfig = render.RenderConfig()
+  scope: kinematics.ScopeSpec = kinematics.ScopeSpec()
+  oracle: oracle_lib.OracleConfig = oracle_lib.OracleConfig()
+  plan: planner.PlanConfig = planner.PlanConfig()
+  respiration_amplitude: float = 0.0   # fractional scale change (0.02-0.05 in vivo); 0 = still
+  respiration_period_s: float = 4.0
+  seconds_per_step: float = 3.0        # simulated clock per action (the dwell window)
+  max_steps: int = 1500
+
+
+class BronchoEnv:
+  """One scope in one airway tree. Plans are cached per target."""
+
+  def __init__(self, tree: AirwayTree, cfg: EnvConfig = EnvConfig(), appearance_seed: int = 0):
+    self.tree, self.cfg = tree, cfg
+    self.scene = scene_from_tree(tree)
+    self.appearance = appearance_lib.appearance_for_domain(cfg.domain, appearance_seed)
+    self.virtual_appearance = appearance_lib.virtual_appearance()
+    self.carina = np.asarray(tree.root.end, np.float32)
+    self._plans: dict[str, planner.Plan] = {}
+    self._goal_cache: dict[str, np.ndarray] = {}
+    self.plan: planner.Plan | None = None
+
+  # --- planning ----------------------------------------------------------------------------------------
+  def plan_for(self, target: str, terminal_branch: int | None = None) -> planner.Plan:
+    if target not in self._plans:
+      if terminal_branch is None:
+        from broncho_jax.sim import airway_gen  # local: the generator is only needed for named targets
+        terminal_branch = airway_gen.plan_target_branches(self.tree, (target,))[target]
+      self._plans[target] = planner.make_plan(self.tree, self.scene, target, terminal_branch, self.cfg.plan,
+                                              self.cfg.scope, self.cfg.oracle)
+    return self._plans[target]
+
+  def subgoal_views(self, target: str) -> np.ndarray:
+    """Virtual views of every subgoal of a target's plan, uint8 (J, H, W, 3), rendered once."""
+    if target not in self._goal_cache:
+      plan = self.plan_for(target)
+      keys = jax.random.split(jax.random.key(0), plan.num_subgoals)
+      images, _ = render.render_frames(self.scene, plan.subgoal_positions, plan.subgoal_rotations,
+                                       self.virtual_appearance, keys, cfg=self.cfg.render, style="virtual")
+      self._goal_cache[target] = np.asarray(render.to_uint8(images))
+    return self._goal_cache[target]
+
+  # --- episode -----------------------------------------------------------------------------------------
+  def reset(self, target: str, seed: int = 0, start_offset_mm: float = 0.0, start_tilt_deg: float = 0.0,
+            terminal_branch: int | None = None) -> dict[str, Any]:
+    """Start an episode toward `target`; a seeded offset/tilt of the start pose gives diverse episodes."""
+    self.plan = self.plan_for(target, terminal_branch)
+    self.goals = self.subgoal_views(target)
+    rng = np.random.default_rng(seed)
+    offset = rng.uniform(-1, 1, 2) * start_offset_mm
+    tilt = rng.uniform(-1, 1, 2) * start_tilt_deg
+    pos, rot = planner.start_pose(self.plan.path, offset, tilt)
+    self.state = kinematics.initial_state(pos, rot)
+    self.oracle_carry = oracle_lib.initial_carry(self.plan.path, self.state.position)
+    self.key = jax.random.fold_in(jax.random.key(seed), 7)
+    self.t, self.subgoal, self.done, self.reached = 0, 0, False, False
+    self.last_contact = False
+    return self.observe()
+
+  def step(self, action) -> tuple[dict[str, Any], dict[str, Any]]:
+    if self.plan is None:
+      raise RuntimeError("call reset() before step()")
+    a = A.parse_action(action)
+    if self.done:
+      raise RuntimeError("episode is over; call reset()")
+    self.state, info = _step_jit(self.scene, self.state, jnp.int32(a), self.cfg.scope)
+    if a == A.Action.SWITCH:
+      if self.subgoal == self.plan.num_subgoals - 1:
+        self.done, self.reached = True, self._at_final_subgoal()
+      else:
+        self.subgoal += 1
+    self.t += 1
+    self.last_contact = bool(info.contact)
+    if self.t >= self.cfg.max_steps:
+      self.done = True
+    return self.observe(), {"contact": bool(info.contact), "limited": bool(info.limited),
+                            "moved_mm": float(info.moved_mm), "done": self.done, "reached": self.reached}
+
+  def _at_final_subgoal(self) -> bool:
+    d = np.linalg.norm(np.asarray(self.state.position) - self.plan.subgoal_positions[-1])
+    return bool(d <= 2.0 * self.cfg.scope.translation_mm)
+
+  def expert(self) -> oracle_lib.OracleOutput:
+    """The oracle's decision for the current state and subgoal (advances its path-progress memory)."""
+    out, self.oracle_carry = _expert_jit(self.plan.path, self.oracle_carry, self.state.position,
+                                         self.state.rotation, jnp.float32(self.plan.subgoal_s[self.subgoal]),
+                                         self.cfg.oracle)
+    return jax.device_get(out)
+
+  def branch_id(self) -> int:
+    return int(containing_segment(self.scene, self.state.position))
+
+  def generation(self) -> int:
+    return self.tree.branches[min(self.branch_id(), len(self.tree) - 1)].generation
+
+  def render_current(self, style: str = "real") -> np.ndarray:
+    scene = self.scene
+    if self.cfg.respiration_amplitude > 0:
+      phase = 2 * np.pi * self.t * self.cfg.seconds_per_step / self.cfg.respiration_period_s
+      scene = scale_scene(scene, self.carina, 1.0 + self.cfg.respiration_amplitude * np.sin(phase))
+    params = self.appearance if style == "real" else self.virtual_appearance
+    key = jax.random.fold_in(self.key, self.t)[None]
+    img, _ = render.render_frames(scene, self.state.position[None], self.state.rotation[None], params, key,
+                                  cfg=self.cfg.render, style=style)
+    return np.asarray(render.to_uint8(img))[0]
+
+  def observe(self) -> dict[str, Any]:
+    rot = np.asarray(self.state.rotation, np.float64)
+    return {
+        "image": self.render_current("real"),
+        "goal": self.goals[self.subgoal],
+        "position": np.asarray(self.state.position, np.float32),
+        "quaternion": pose_lib.quat_from_matrix(rot).astype(np.float32),
+        "generation": self.generation(),
+        "contact": self.last_contact,
+        "subgoal_index": self.subgoal,
+        "num_subgoals": self.plan.num_subgoals,
+        "step": self.t,
+    }
+
+
+_step_jit = jax.jit(kinematics.step_scope, static_argnums=3)
+_expert_jit = jax.jit(oracle_lib.expert_decision, static_argnums=5)
+
+
+def _rollout_expert_fn(scene: Scene, path, subgoal_s, num_subgoals, state, *, steps, spec, ocfg):
+  """One expert episode on geometry only (no rendering): per-step pose, label, acceptable set, subgoal."""
+  carry = oracle_lib.initial_carry(path, state.position)
+
+  def body(c, _):
+    st, oc, j, done = c
+    out, oc = oracle_lib.expert_decision(path, oc, st.position, st.rotation, subgoal_s[j], ocfg)
+    action = jnp.where(done, A.Action.SWITCH, out.action)
+    st2, info = kinematics.step_scope(scene, st, action, spec)
+    is_switch = action == A.Action.SWITCH
+    last = j == num_subgoals - 1
+    rec = dict(position=st.position, rotation=st.rotation, action=out.action, acceptable=out.acceptable,
+               subgoal=j, valid=~done, contact=info.contact & ~done,
+               generation=path.generation[oc.progress])
+    j2 = jnp.where(is_switch & ~last & ~done, j + 1, j)
+    done2 = done | (is_switch & last)
+    return (st2, oc, j2, done2), rec
+
+  init = (state, carry, jnp.int32(0), jnp.bool_(False))
+  (final, _, _, done), rec = jax.lax.scan(body, init, None, length=steps)
+  return rec, final, done
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "spec", "ocfg"))
+def rollout_expert(scene: Scene, paths, subgoal_s, num_subgoals, states, *, steps: int,
+                   spec: kinematics.ScopeSpec = kinematics.ScopeSpec(),
+                   ocfg: oracle_lib.OracleConfig = oracle_lib.OracleConfig()):
+  """Batched expert episodes: B plans (stacked PathArrays, padded subgoal_s (B, J), num_subgoals (B,), states)."""
+  fn = functools.partial(_rollout_expert_fn, steps=steps, spec=spec, ocfg=ocfg)
+  return jax.vmap(fn, in_axes=(None, 0, 0, 0, 0))(scene, paths, subgoal_s, num_subgoals, states)
+
+
+def stack_plans(plans: list[planner.Plan], offsets=None, tilts=None):
+  """Stack plans for `rollout_expert`: paths, padded subgoal arc lengths, counts and start states."""
+  j_max = max(p.num_subgoals for p in plans)
+  paths = jax.tree.map(lambda *xs: jnp.stack(xs), *[p.path for p in plans])
+  sub_s = np.stack([np.pad(p.subgoal_s, (0, j_max - p.num_subgoals), mode="edge") for p in plans])
+  counts = np.asarray([p.num_subgoals for p in plans], np.int32)
+  starts = []
+  for i, p in enumerate(plans):
+    off = (0.0, 0.0) if offsets is None else offsets[i]
+    tilt = (0.0, 0.0) if tilts is None else tilts[i]
+    starts.append(kinematics.initial_state(*planner.start_pose(p.path, off, tilt)))
+  states = jax.tree.map(lambda *xs: jnp.stack(xs), *starts)
+  return paths, jnp.asarray(sub_s), jnp.asarray(counts), states

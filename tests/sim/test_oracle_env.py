@@ -1,0 +1,100 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from broncho_jax.actions import NUM_ACTIONS, Action, has_opposed_pair
+from broncho_jax.sim import airway_gen, env as env_lib, expert_flights, oracle, planner
+from broncho_jax.sim.scene import scene_from_tree
+
+TARGETS = ("RB1", "RB4", "LB10")
+
+
+@pytest.fixture(scope="module")
+def flights(small_tree):
+  return expert_flights.fly_expert(small_tree, TARGETS)
+
+
+def test_expert_reaches_every_target_without_penetration(flights):
+  s = flights.summary(env_lib.EnvConfig())
+  assert s["reached"] == s["total"] == len(TARGETS)
+  assert s["penetrations"] == 0
+  assert all(g >= 2 for g in s["max_generation"])
+  assert s["max_generation"] == s["terminal_generation"]
+
+
+def test_acceptable_sets_are_well_formed_along_flights(flights):
+  valid = flights.records["valid"]
+  acc = flights.records["acceptable"][valid]
+  act = flights.records["action"][valid]
+  sizes = acc.sum(-1)
+  assert sizes.min() >= 1 and sizes.max() <= 4
+  assert acc[np.arange(len(act)), act].all(), "the expert label is always acceptable"
+  assert not any(has_opposed_pair(a) for a in acc)
+  assert (act == Action.SWITCH).sum() == sum(p.num_subgoals for p in flights.plans)
+
+
+def test_acceptable_sets_under_random_perturbations(flights):
+  """Poses jittered off the expert flight (rotated, shifted) still give 1-4 actions, never opposed."""
+  plan = flights.plans[1]
+  rng = np.random.default_rng(0)
+  outs = []
+  decide = jax.jit(oracle.expert_decision, static_argnums=5)
+  for j in range(plan.num_subgoals):
+    for _ in range(4):
+      pos = plan.subgoal_positions[j] + rng.normal(0, 0.7, 3).astype(np.float32)
+      ang = rng.normal(0, 15, 3)
+      from broncho_jax.sim import pose
+      rot = (plan.subgoal_rotations[j] @ pose.rot_x(ang[0]) @ pose.rot_y(ang[1]) @ pose.rot_z(ang[2]))
+      carry = oracle.initial_carry(plan.path, jnp.asarray(pos))
+      out, _ = decide(plan.path, carry, pos, rot.astype(np.float32), jnp.float32(plan.subgoal_s[j]),
+                      oracle.OracleConfig())
+      outs.append(np.asarray(out.acceptable))
+  outs = np.stack(outs)
+  assert outs.shape[1] == NUM_ACTIONS
+  assert outs.sum(-1).min() >= 1 and outs.sum(-1).max() <= 4
+  assert not any(has_opposed_pair(a) for a in outs)
+
+
+def test_switch_acceptable_exactly_at_a_subgoal(flights):
+  plan = flights.plans[0]
+  j = plan.num_subgoals // 2
+  carry = oracle.initial_carry(plan.path, jnp.asarray(plan.subgoal_positions[j]))
+  out, _ = oracle.expert_decision(plan.path, carry, plan.subgoal_positions[j], plan.subgoal_rotations[j],
+                                  jnp.float32(plan.subgoal_s[j]))
+  assert bool(out.acceptable[Action.SWITCH]) and int(out.action) == Action.SWITCH
+
+
+def test_preop_priors_are_motion_actions(flights):
+  for p in flights.plans:
+    assert p.preop_actions.shape == (p.num_subgoals,)
+    assert set(np.unique(p.preop_actions)) <= {int(a) for a in Action if a != Action.SWITCH}
+    assert (p.preop_actions == Action.FORWARD).mean() > 0.3
+
+
+def test_env_reset_step_and_agreement_with_batched_rollout(small_tree, flights):
+  env = env_lib.BronchoEnv(small_tree)
+  obs = env.reset("RB4", seed=0)
+  assert obs["image"].shape == (64, 85, 3) and obs["image"].dtype == np.uint8
+  assert obs["goal"].shape == (64, 85, 3) and obs["subgoal_index"] == 0
+  assert obs["quaternion"].shape == (4,) and obs["generation"] == 0
+  # Fly the single-scope env with its own expert: it must retrace the batched rollout step for step.
+  i = TARGETS.index("RB4")
+  expected = flights.records["position"][i][flights.records["valid"][i]]
+  positions, info = [np.asarray(env.state.position)], {"done": False}
+  while not info["done"]:
+    out = env.expert()
+    obs, info = env.step(int(out.action))
+    positions.append(np.asarray(env.state.position))
+  assert info["reached"]
+  np.testing.assert_allclose(np.stack(positions[:-1]), expected, atol=1e-4)
+  with pytest.raises(RuntimeError, match="episode is over"):
+    env.step(Action.FORWARD)
+
+
+def test_env_rejects_unknown_actions(small_tree):
+  env = env_lib.BronchoEnv(small_tree)
+  env.reset("RB1")
+  for bad in (7, -1, "sideways", 2.5):
+    with pytest.raises(ValueError, match="unknown action"):
+      env.step(bad)
