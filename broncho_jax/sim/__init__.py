@@ -1,0 +1,1 @@
+from broncho_jax.sim.ssim import ssim

@@ -1,0 +1,185 @@
+"""Structural similarity (SSIM) in pure JAX, matching scikit-image's gaussian-weighted SSIM.
+
+The paper scores closed-loop runs by the SSIM between the final frames and the target view, and the lens
+contamination is calibrated to a mean SSIM of 0.59. Both numbers are only comparable to the paper's if our
+SSIM is the reference one, so this module reproduces
+
+  skimage.metrics.structural_similarity(a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
+                                        channel_axis=-1, data_range=1)
+
+exactly (within float32 round-off, < 1e-4): scipy.ndimage's truncate=3.5 gaussian, its 'reflect' boundary
+(half-sample symmetric, numpy's 'symmetric'), the population covariance, K1=0.01, K2=0.03, the crop of
+(win_size-1)//2 border pixels and the per-channel mean.
+
+Every public function is jitted (sigma and win_size static) and composes with `jax.vmap` and outer jits.
+Images are HxWxC or HxW floats; a batch is a leading axis.
+"""
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+K1 = 0.01
+K2 = 0.03
+# skimage fixes truncate=3.5 whenever gaussian_weights=True, so that sigma=1.5 gives Wang et al.'s 11-tap window.
+TRUNCATE = 3.5
+
+
+def gaussian_taps(sigma: float, truncate: float = TRUNCATE) -> np.ndarray:
+  """The 1-D kernel scipy.ndimage.gaussian_filter1d uses: radius int(truncate*sigma+0.5), normalised."""
+  radius = int(truncate * float(sigma) + 0.5)
+  x = np.arange(-radius, radius + 1, dtype=np.float64)
+  # Normalise in float64 before the cast so the float32 taps sum to 1 as closely as float32 allows.
+  w = np.exp(-0.5 * (x / float(sigma)) ** 2)
+  return (w / w.sum()).astype(np.float32)
+
+
+def _reflect_pad(x: jax.Array, radius: int, axis: int) -> jax.Array:
+  # scipy's 'reflect' (d c b a | a b c d | d c b a) repeats the edge sample: numpy/jax call that 'symmetric'.
+  pad = [(0, 0)] * x.ndim
+  pad[axis] = (radius, radius)
+  return jnp.pad(x, pad, mode="symmetric")
+
+
+def _correlate1d(x: jax.Array, taps: np.ndarray, axis: int) -> jax.Array:
+  # Shifted multiply-adds: XLA fuses the static slices into one loop, which beats a depthwise conv on CPU
+  # for an 11-tap kernel and stays trivially vmappable.
+  radius = (taps.shape[0] - 1) // 2
+  n = x.shape[axis]
+  xp = _reflect_pad(x, radius, axis)
+  out = None
+  for k, w in enumerate(taps.tolist()):
+    term = jax.lax.slice_in_dim(xp, k, k + n, axis=axis) * w
+    out = term if out is None else out + term
+  return out
+
+
+def gaussian_filter_hw(x_HxWxC: jax.Array, sigma: float = 1.5) -> jax.Array:
+  """Separable gaussian over the two spatial axes (channels apart), as scipy.ndimage with mode='reflect'."""
+  taps = gaussian_taps(sigma)
+  return _correlate1d(_correlate1d(x_HxWxC, taps, axis=0), taps, axis=1)
+
+
+def _as_hwc(x: jax.Array) -> jax.Array:
+  x = jnp.asarray(x, jnp.float32)
+  if x.ndim == 2:
+    return x[..., None]
+  if x.ndim != 3:
+    raise ValueError(f"expected an HxW or HxWxC image, got shape {x.shape}")
+  return x
+
+
+def _check_size(shape: tuple[int, ...], win_size: int) -> None:
+  if win_size % 2 != 1:
+    raise ValueError(f"win_size must be odd, got {win_size}")
+  if shape[0] < win_size or shape[1] < win_size:
+    raise ValueError(f"win_size {win_size} exceeds image extent {shape[:2]} (skimage raises here too)")
+
+
+class _Moments(NamedTuple):
+  """Per-image statistics; with them a pair needs only one more filter pass (the cross term)."""
+  centred: jax.Array   # x - c, HxWxC
+  offset: jax.Array    # c, the per-channel mean, shape (C,)
+  mean: jax.Array      # filter(x - c)
+  sq: jax.Array        # filter((x - c)^2)
+
+
+def _moments(x_HxWxC: jax.Array, sigma: float) -> _Moments:
+  # Variances come as E[x^2] - E[x]^2, which cancels catastrophically in float32 on bright flat regions
+  # (skimage works in float64). Both terms are shift-invariant, so subtracting each image's channel mean
+  # first keeps the operands small and the float32 result within ~1e-6 of float64.
+  c = jnp.mean(x_HxWxC, axis=(0, 1))
+  xc = x_HxWxC - c
+  return _Moments(xc, c, gaussian_filter_hw(xc, sigma), gaussian_filter_hw(xc * xc, sigma))
+
+
+def _ssim_map_from_moments(ma: _Moments, mb: _Moments, data_range: jax.Array | float,
+                           sigma: float) -> jax.Array:
+  cross = gaussian_filter_hw(ma.centred * mb.centred, sigma)
+  vx = ma.sq - ma.mean * ma.mean
+  vy = mb.sq - mb.mean * mb.mean
+  vxy = cross - ma.mean * mb.mean
+  ux = ma.mean + ma.offset
+  uy = mb.mean + mb.offset
+  c1 = (K1 * data_range) ** 2
+  c2 = (K2 * data_range) ** 2
+  num = (2.0 * ux * uy + c1) * (2.0 * vxy + c2)
+  den = (ux * ux + uy * uy + c1) * (vx + vy + c2)
+  return num / den
+
+
+def _crop_mean(s_HxWxC: jax.Array, win_size: int) -> jax.Array:
+  # skimage ignores a filter-radius strip around the edges; every channel has the same count of pixels,
+  # so the mean over all cropped values equals the mean of the per-channel means.
+  pad = (win_size - 1) // 2
+  h, w = s_HxWxC.shape[:2]
+  return jnp.mean(s_HxWxC[pad:h - pad, pad:w - pad])
+
+
+@functools.partial(jax.jit, static_argnames=("sigma", "win_size"))
+def ssim_map(a: jax.Array, b: jax.Array, *, data_range: float = 1.0, sigma: float = 1.5,
+             win_size: int = 11) -> jax.Array:
+  """The local SSIM map (skimage's `full=True` S, uncropped), same shape as the inputs."""
+  if a.shape != b.shape:
+    raise ValueError(f"images differ in shape: {a.shape} vs {b.shape}")
+  a3, b3 = _as_hwc(a), _as_hwc(b)
+  _check_size(a3.shape, win_size)
+  s = _ssim_map_from_moments(_moments(a3, sigma), _moments(b3, sigma), data_range, sigma)
+  return s.reshape(a.shape)
+
+
+@functools.partial(jax.jit, static_argnames=("sigma", "win_size"))
+def ssim(a: jax.Array, b: jax.Array, *, data_range: float = 1.0, sigma: float = 1.5,
+         win_size: int = 11) -> jax.Array:
+  """Mean SSIM of two HxWxC (or HxW) float images, a float32 scalar (1.0 for identical images)."""
+  if a.shape != b.shape:
+    raise ValueError(f"images differ in shape: {a.shape} vs {b.shape}")
+  a3, b3 = _as_hwc(a), _as_hwc(b)
+  _check_size(a3.shape, win_size)
+  s = _ssim_map_from_moments(_moments(a3, sigma), _moments(b3, sigma), data_range, sigma)
+  return _crop_mean(s, win_size)
+
+
+@functools.partial(jax.jit, static_argnames=("sigma", "win_size"))
+def ssim_batch(a_BxHxWxC: jax.Array, b_BxHxWxC: jax.Array, *, data_range: float = 1.0,
+               sigma: float = 1.5, win_size: int = 11) -> jax.Array:
+  """SSIM of corresponding pairs along a leading batch axis: shape (B,)."""
+  fn = functools.partial(ssim, data_range=data_range, sigma=sigma, win_size=win_size)
+  return jax.vmap(fn)(a_BxHxWxC, b_BxHxWxC)
+
+
+@functools.partial(jax.jit, static_argnames=("sigma", "win_size"))
+def ssim_matrix(a_NxHxWxC: jax.Array, b_MxHxWxC: jax.Array, *, data_range: float = 1.0,
+                sigma: float = 1.5, win_size: int = 11) -> jax.Array:
+  """SSIM of every pair (a_i, b_j): shape (N, M). Each image's own statistics are filtered once.
+
+  Rows are mapped sequentially (`lax.map`) and columns vectorised, so memory stays at M images' worth of
+  intermediates however long N is (e.g. the final 30 frames of a run against a few target views).
+  """
+  if a_NxHxWxC.shape[1:] != b_MxHxWxC.shape[1:]:
+    raise ValueError(f"image shapes differ: {a_NxHxWxC.shape[1:]} vs {b_MxHxWxC.shape[1:]}")
+  a3 = jax.vmap(_as_hwc)(a_NxHxWxC)
+  b3 = jax.vmap(_as_hwc)(b_MxHxWxC)
+  _check_size(a3.shape[1:], win_size)
+  mom = functools.partial(_moments, sigma=sigma)
+  ma, mb = jax.vmap(mom)(a3), jax.vmap(mom)(b3)
+
+  def pair(one_a: _Moments, one_b: _Moments) -> jax.Array:
+    return _crop_mean(_ssim_map_from_moments(one_a, one_b, data_range, sigma), win_size)
+
+  def row(one_a: _Moments) -> jax.Array:
+    return jax.vmap(pair, in_axes=(None, 0))(one_a, mb)
+
+  return jax.lax.map(row, ma)
+
+
+def best_pair(a_NxHxWxC: jax.Array, b_MxHxWxC: jax.Array, **kwargs) -> tuple[jax.Array, jax.Array, jax.Array]:
+  """The highest-SSIM pair: (ssim, i, j), e.g. the best final frame against the target view(s)."""
+  m = ssim_matrix(a_NxHxWxC, b_MxHxWxC, **kwargs)
+  flat = jnp.argmax(m)
+  i, j = jnp.unravel_index(flat, m.shape)
+  return m[i, j], i, j
