@@ -81,7 +81,7 @@ def _blur(img: jax.Array, sigma: jax.Array, radius: int) -> jax.Array:
   """Separable gaussian with a traced sigma and a static support; sigma -> 0 is the identity."""
   x = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
   taps = jnp.exp(-0.5 * (x / jnp.maximum(sigma, 0.05)) ** 2)
-  taps = taps / jnp.sum(taps)
+  taps = _once(taps / jnp.sum(taps))
   h, w = img.shape[:2]
   img = _once(img)
   p = jnp.pad(img, ((radius, radius), (0, 0), (0, 0)), mode="symmetric")
@@ -101,7 +101,7 @@ def _smooth_field(key: jax.Array, h: int, w: int, cells: int) -> jax.Array:
   """Zero-mean, unit-std low-frequency noise (H, W): `cells` blobs along the short side."""
   gh, gw = (cells, max(2, round(cells * w / h))) if h <= w else (max(2, round(cells * h / w)), cells)
   n = jax.image.resize(jax.random.normal(key, (gh + 1, gw + 1)), (h, w), "cubic")
-  return (n - jnp.mean(n)) / (jnp.std(n) + 1e-6)
+  return _once((n - jnp.mean(n)) / (jnp.std(n) + 1e-6))
 
 
 def _screen(img: jax.Array, light: jax.Array) -> jax.Array:

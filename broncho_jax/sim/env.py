@@ -2,6 +2,7 @@
 
 `BronchoEnv` is the single-scope API the runtime's simulated robot and the data builders use;
 `BatchedEnv` steps many scopes (one per plan) in one jitted call for data generation and evaluation.
+The batched rollouts (expert, perturbed expert, random exploration) live in `rollouts.py`.
 An observation carries the real-style frame, the current virtual subgoal, the pose, the generation of the
 branch holding the tip, the contact flag and the subgoal index: the episode schema of DESIGN.md.
 """
@@ -149,38 +150,6 @@ class BronchoEnv:
 
 _step_jit = jax.jit(kinematics.step_scope, static_argnums=3)
 _expert_jit = jax.jit(oracle_lib.expert_decision, static_argnums=5)
-
-
-def _rollout_expert_fn(scene: Scene, path, subgoal_s, num_subgoals, state, *, steps, spec, ocfg):
-  """One expert episode on geometry only (no rendering): per-step pose, label, acceptable set, subgoal."""
-  carry = oracle_lib.initial_carry(path, state.position)
-
-  def body(c, _):
-    st, oc, j, done = c
-    out, oc = oracle_lib.expert_decision(path, oc, st.position, st.rotation, subgoal_s[j], ocfg)
-    action = jnp.where(done, A.Action.SWITCH, out.action)
-    st2, info = kinematics.step_scope(scene, st, action, spec)
-    is_switch = action == A.Action.SWITCH
-    last = j == num_subgoals - 1
-    rec = dict(position=st.position, rotation=st.rotation, action=out.action, acceptable=out.acceptable,
-               subgoal=j, valid=~done, contact=info.contact & ~done,
-               generation=path.generation[oc.progress])
-    j2 = jnp.where(is_switch & ~last & ~done, j + 1, j)
-    done2 = done | (is_switch & last)
-    return (st2, oc, j2, done2), rec
-
-  init = (state, carry, jnp.int32(0), jnp.bool_(False))
-  (final, _, _, done), rec = jax.lax.scan(body, init, None, length=steps)
-  return rec, final, done
-
-
-@functools.partial(jax.jit, static_argnames=("steps", "spec", "ocfg"))
-def rollout_expert(scene: Scene, paths, subgoal_s, num_subgoals, states, *, steps: int,
-                   spec: kinematics.ScopeSpec = kinematics.ScopeSpec(),
-                   ocfg: oracle_lib.OracleConfig = oracle_lib.OracleConfig()):
-  """Batched expert episodes: B plans (stacked PathArrays, padded subgoal_s (B, J), num_subgoals (B,), states)."""
-  fn = functools.partial(_rollout_expert_fn, steps=steps, spec=spec, ocfg=ocfg)
-  return jax.vmap(fn, in_axes=(None, 0, 0, 0, 0))(scene, paths, subgoal_s, num_subgoals, states)
 
 
 def stack_plans(plans: list[planner.Plan], offsets=None, tilts=None):

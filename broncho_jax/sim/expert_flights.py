@@ -11,7 +11,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from broncho_jax.sim import airway_gen, env as env_lib, planner
+from broncho_jax.sim import airway_gen, env as env_lib, planner, rollouts
 from broncho_jax.sim.scene import Scene, lumen_sdf, scene_from_tree
 from broncho_jax.sim.tree import AirwayTree
 
@@ -49,14 +49,21 @@ class FlightSet:
 
 
 def fly_expert(tree: AirwayTree | None = None, targets=airway_gen.DEFAULT_PHANTOM_TARGETS,
-               cfg: env_lib.EnvConfig = env_lib.EnvConfig(), start_offsets=None, start_tilts=None) -> FlightSet:
-  """Plan each target and fly the expert to all of them at once (start perturbations optional, per target)."""
+               cfg: env_lib.EnvConfig = env_lib.EnvConfig(), start_offsets=None, start_tilts=None,
+               epsilon: float = 0.0, seed: int = 0, plans: list[planner.Plan] | None = None) -> FlightSet:
+  """Plan each target and fly the expert to all of them at once.
+
+  Optional per-target start offsets (mm) / tilts (deg), and `epsilon`-perturbed execution seeded by `seed`
+  (see `rollouts.rollout_expert`). Pass `plans` to reuse plans made earlier for the same tree.
+  """
   tree = airway_gen.default_phantom() if tree is None else tree
   scene = scene_from_tree(tree)
-  branches = airway_gen.plan_target_branches(tree, targets)
-  plans = [planner.make_plan(tree, scene, t, branches[t], cfg.plan, cfg.scope, cfg.oracle) for t in targets]
+  if plans is None:
+    branches = airway_gen.plan_target_branches(tree, targets)
+    plans = [planner.make_plan(tree, scene, t, branches[t], cfg.plan, cfg.scope, cfg.oracle) for t in targets]
   paths, sub_s, counts, states = env_lib.stack_plans(plans, start_offsets, start_tilts)
-  rec, final, done = env_lib.rollout_expert(scene, paths, sub_s, counts, states, steps=cfg.max_steps,
-                                            spec=cfg.scope, ocfg=cfg.oracle)
+  keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), 17), len(plans))
+  rec, final, done = rollouts.rollout_expert(scene, paths, sub_s, counts, states, keys, epsilon,
+                                             steps=cfg.max_steps, spec=cfg.scope, ocfg=cfg.oracle)
   rec = {k: np.asarray(v) for k, v in jax.device_get(rec).items()}
   return FlightSet(tree, scene, plans, rec, np.asarray(done), np.asarray(final.position))

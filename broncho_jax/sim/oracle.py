@@ -120,3 +120,20 @@ def expert_decision(path: PathArrays, carry: OracleCarry, position, rotation, su
   acceptable = acceptable | (jnp.arange(A.NUM_ACTIONS) == action) & ~jnp.any(acceptable)
   out = OracleOutput(action.astype(jnp.int32), acceptable, yaw, pitch, remaining)
   return out, OracleCarry(progress, best_s, stuck)
+
+
+def pose_goal_acceptable(position, rotation, goal_position, goal_rotation, cfg: OracleConfig = OracleConfig()):
+  """Acceptable actions from a pose toward a goal pose (no path): for exploration triplets.
+
+  Heading errors are those of the goal's optical axis seen in the current camera frame; translation is the
+  goal's offset along the current optical axis. Same primitives and thresholds as `expert_decision`.
+  """
+  fwd_goal = rotation.T @ goal_rotation[:, 2]
+  yaw = jnp.rad2deg(jnp.arctan2(fwd_goal[0], fwd_goal[2]))
+  pitch = jnp.rad2deg(jnp.arctan2(-fwd_goal[1], fwd_goal[2]))
+  along = jnp.dot(goal_position - position, rotation[:, 2])
+  err = jnp.maximum(jnp.abs(yaw), jnp.abs(pitch))
+  reached = (jnp.abs(along) <= cfg.reach_mm) & (err < cfg.deadband_deg)
+  acceptable = jnp.stack([along > cfg.reach_mm, along < -cfg.reach_mm, yaw < -cfg.deadband_deg,
+                          yaw > cfg.deadband_deg, pitch > cfg.deadband_deg, pitch < -cfg.deadband_deg, reached])
+  return acceptable
