@@ -19,7 +19,7 @@ import numpy as np
 from broncho_jax import actions as A
 from broncho_jax.sim import appearance as appearance_lib
 from broncho_jax.sim import kinematics, oracle as oracle_lib, planner, pose as pose_lib, render
-from broncho_jax.sim.scene import Scene, containing_segment, scale_scene, scene_from_tree
+from broncho_jax.sim.scene import containing_segment, scene_from_tree
 from broncho_jax.sim.tree import AirwayTree
 
 
@@ -122,15 +122,17 @@ class BronchoEnv:
   def generation(self) -> int:
     return self.tree.branches[min(self.branch_id(), len(self.tree) - 1)].generation
 
+  def breath_scale(self, step: int) -> float:
+    """Airway scale at a step: 1 + A sin(2 pi t / T) with t the simulated clock."""
+    phase = 2 * np.pi * step * self.cfg.seconds_per_step / self.cfg.respiration_period_s
+    return float(1.0 + self.cfg.respiration_amplitude * np.sin(phase))
+
   def render_current(self, style: str = "real") -> np.ndarray:
-    scene = self.scene
-    if self.cfg.respiration_amplitude > 0:
-      phase = 2 * np.pi * self.t * self.cfg.seconds_per_step / self.cfg.respiration_period_s
-      scene = scale_scene(scene, self.carina, 1.0 + self.cfg.respiration_amplitude * np.sin(phase))
     params = self.appearance if style == "real" else self.virtual_appearance
     key = jax.random.fold_in(self.key, self.t)[None]
-    img, _ = render.render_frames(scene, self.state.position[None], self.state.rotation[None], params, key,
-                                  cfg=self.cfg.render, style=style)
+    img, _ = render.render_frames(self.scene, self.state.position[None], self.state.rotation[None], params, key,
+                                  jnp.asarray([self.breath_scale(self.t)]), self.carina, cfg=self.cfg.render,
+                                  style=style)
     return np.asarray(render.to_uint8(img))[0]
 
   def observe(self) -> dict[str, Any]:

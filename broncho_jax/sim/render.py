@@ -117,10 +117,16 @@ def _trace_ray(o, d, near: Scene, cfg: RenderConfig):
   return t, x, n
 
 
-def _render_one(scene: Scene, position, rotation, params, key, *, cfg: RenderConfig, style: str, rays_cam):
+def _render_one(scene: Scene, position, rotation, params, key, scale, *, cfg: RenderConfig, style: str, rays_cam,
+                center):
+  # Respiration scales the airway by `scale` about `center`. Rendering the scaled airway from p equals
+  # rendering the rest airway from c + (p - c) / scale with distances times `scale`; the texture then stays
+  # attached to the tissue, as it should.
+  position = center + (position - center) / scale
   near = nearest_segments(scene, position, cfg.num_nearest)
   dirs = rays_cam.reshape(-1, 3) @ rotation.T                  # world-frame ray directions (P, 3)
   t, x, n = jax.vmap(_trace_ray, in_axes=(None, 0, None, None))(position, dirs, near, cfg)
+  t = jnp.where(t >= cfg.far_mm - 1e-3, t, t * scale)
   shade = appearance_lib.shade_real if style == "real" else appearance_lib.shade_virtual
   rgb = shade(params, t, x, n, dirs, far_mm=cfg.far_mm)
   image = rgb.reshape(cfg.height, cfg.width, 3)
@@ -130,18 +136,22 @@ def _render_one(scene: Scene, position, rotation, params, key, *, cfg: RenderCon
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "style"))
-def render_frames(scene: Scene, positions, rotations, params, keys, *, cfg: RenderConfig = RenderConfig(),
-                  style: str = "real"):
+def render_frames(scene: Scene, positions, rotations, params, keys, breath_scale=None, breath_center=None, *,
+                  cfg: RenderConfig = RenderConfig(), style: str = "real"):
   """Images (B, H, W, 3) float32 in [0, 1] and depth along the ray (B, H, W) mm, for B poses.
 
   positions (B, 3) mm, rotations (B, 3, 3) world_from_camera, params an `appearance.Appearance`, keys (B,)
-  PRNG keys (sensor noise). `style` is "real" or "virtual".
+  PRNG keys (sensor noise). `style` is "real" or "virtual". Respiration: `breath_scale` (B,) scales the
+  airway about `breath_center` (3,) (e.g. the carina) per frame; None renders the airway at rest.
   """
   if style not in ("real", "virtual"):
     raise ValueError(f"style must be 'real' or 'virtual', got {style!r}")
+  b = positions.shape[0]
+  scale = jnp.ones((b,), jnp.float32) if breath_scale is None else jnp.asarray(breath_scale, jnp.float32)
+  center = jnp.zeros(3, jnp.float32) if breath_center is None else jnp.asarray(breath_center, jnp.float32)
   rays = jnp.asarray(cfg.camera.ray_directions())
-  fn = functools.partial(_render_one, cfg=cfg, style=style, rays_cam=rays)
-  return jax.vmap(fn, in_axes=(None, 0, 0, None, 0))(scene, positions, rotations, params, keys)
+  fn = functools.partial(_render_one, cfg=cfg, style=style, rays_cam=rays, center=center)
+  return jax.vmap(fn, in_axes=(None, 0, 0, None, 0, 0))(scene, positions, rotations, params, keys, scale)
 
 
 def to_uint8(images) -> jax.Array:

@@ -90,3 +90,18 @@ def test_domains_differ_and_unknown_domain_fails():
   assert not np.allclose(np.asarray(a.base_rgb), np.asarray(b.base_rgb))
   with pytest.raises(ValueError, match="unknown domain"):
     appearance.appearance_for_domain("mars", 0)
+
+
+def test_respiration_scale_equals_rendering_the_scaled_airway(poses):
+  from broncho_jax.sim.scene import scale_scene
+  scene, plan = poses
+  pos, rot = plan.subgoal_positions[3:4], plan.subgoal_rotations[3:4]
+  center = np.asarray(plan.path.points[0])
+  keys = jax.random.split(jax.random.key(0), 1)
+  virt = appearance.virtual_appearance()
+  _, d_warp = render.render_frames(scene, pos, rot, virt, keys, np.asarray([1.04]), center, cfg=CFG, style="virtual")
+  _, d_scaled = render.render_frames(scale_scene(scene, center, 1.04), pos, rot, virt, keys, cfg=CFG,
+                                     style="virtual")
+  np.testing.assert_allclose(np.asarray(d_warp), np.asarray(d_scaled), rtol=1e-3, atol=1e-3)
+  _, d_rest = render.render_frames(scene, pos, rot, virt, keys, cfg=CFG, style="virtual")
+  assert np.abs(np.asarray(d_rest) - np.asarray(d_warp)).mean() > 0.05
