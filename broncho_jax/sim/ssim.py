@@ -30,38 +30,51 @@ TRUNCATE = 3.5
 
 
 def gaussian_taps(sigma: float, truncate: float = TRUNCATE) -> np.ndarray:
-  """The 1-D kernel scipy.ndimage.gaussian_filter1d uses: radius int(truncate*sigma+0.5), normalised."""
+  """The 1-D kernel (float64) scipy.ndimage.gaussian_filter1d uses: radius int(truncate*sigma+0.5), normalised."""
   radius = int(truncate * float(sigma) + 0.5)
   x = np.arange(-radius, radius + 1, dtype=np.float64)
-  # Normalise in float64 before the cast so the float32 taps sum to 1 as closely as float32 allows.
   w = np.exp(-0.5 * (x / float(sigma)) ** 2)
-  return (w / w.sum()).astype(np.float32)
+  return w / w.sum()
 
 
-def _reflect_pad(x: jax.Array, radius: int, axis: int) -> jax.Array:
-  # scipy's 'reflect' (d c b a | a b c d | d c b a) repeats the edge sample: numpy/jax call that 'symmetric'.
-  pad = [(0, 0)] * x.ndim
-  pad[axis] = (radius, radius)
-  return jnp.pad(x, pad, mode="symmetric")
+def reflect_index(n: int, radius: int) -> np.ndarray:
+  """(n, 2r+1) input indices each tap reads under scipy's 'reflect' (d c b a | a b c d | d c b a) boundary,
+  reflecting again for kernels longer than the image, as scipy does."""
+  j = np.arange(n)[:, None] + np.arange(-radius, radius + 1)[None, :]
+  period = 2 * n
+  j = np.mod(j, period)
+  return np.where(j < n, j, period - 1 - j)
 
 
-def _correlate1d(x: jax.Array, taps: np.ndarray, axis: int) -> jax.Array:
-  # Shifted multiply-adds: XLA fuses the static slices into one loop, which beats a depthwise conv on CPU
-  # for an 11-tap kernel and stays trivially vmappable.
-  radius = (taps.shape[0] - 1) // 2
-  n = x.shape[axis]
-  xp = _reflect_pad(x, radius, axis)
-  out = None
-  for k, w in enumerate(taps.tolist()):
-    term = jax.lax.slice_in_dim(xp, k, k + n, axis=axis) * w
-    out = term if out is None else out + term
-  return out
+@functools.lru_cache(maxsize=None)
+def reflect_onehot(n: int, radius: int) -> np.ndarray:
+  """(2r+1, n, n) float32: O[k, i, j] = 1 where tap k of output i reads input j. With traced taps w,
+  einsum('k,kij->ij', w, O) is the filter as a matrix."""
+  o = np.zeros((2 * radius + 1, n, n), np.float32)
+  idx = reflect_index(n, radius)
+  for k in range(2 * radius + 1):
+    np.add.at(o[k], (np.arange(n), idx[:, k]), 1.0)
+  return o
+
+
+@functools.lru_cache(maxsize=None)
+def gaussian_matrix(n: int, sigma: float) -> np.ndarray:
+  """(n, n) float32 matrix M with M @ x = scipy.ndimage.gaussian_filter1d(x, sigma, mode='reflect',
+  truncate=3.5) along the first axis; built in float64 so the boundary folds add up exactly."""
+  taps = gaussian_taps(sigma).astype(np.float64)
+  o = reflect_onehot(n, (taps.shape[0] - 1) // 2).astype(np.float64)
+  return np.einsum("k,kij->ij", taps, o).astype(np.float32)
 
 
 def gaussian_filter_hw(x_HxWxC: jax.Array, sigma: float = 1.5) -> jax.Array:
-  """Separable gaussian over the two spatial axes (channels apart), as scipy.ndimage with mode='reflect'."""
-  taps = gaussian_taps(sigma)
-  return _correlate1d(_correlate1d(x_HxWxC, taps, axis=0), taps, axis=1)
+  """Separable gaussian over the two spatial axes (channels apart), as scipy.ndimage with mode='reflect'.
+
+  Two small matmuls, not shifted adds: XLA's CPU fusion otherwise merges both passes into one loop and
+  recomputes the first pass for every tap of the second (11x the work); a dot is always materialised.
+  """
+  h, w = x_HxWxC.shape[:2]
+  x = jnp.einsum("ij,jwc->iwc", gaussian_matrix(h, float(sigma)), x_HxWxC, precision="highest")
+  return jnp.einsum("vw,iwc->ivc", gaussian_matrix(w, float(sigma)), x, precision="highest")
 
 
 def _as_hwc(x: jax.Array) -> jax.Array:
