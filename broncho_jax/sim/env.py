@@ -167,3 +167,69 @@ def stack_plans(plans: list[planner.Plan], offsets=None, tilts=None):
     starts.append(kinematics.initial_state(*planner.start_pose(p.path, off, tilt)))
   states = jax.tree.map(lambda *xs: jnp.stack(xs), *starts)
   return paths, jnp.asarray(sub_s), jnp.asarray(counts), states
+
+
+@functools.partial(jax.jit, static_argnames=("spec", "cfg"))
+def _batched_step(scene, states, subgoal, num_subgoals, done, actions, params, keys, scales, center, *, spec, cfg):
+  """Kinematics + subgoal bookkeeping + real-style frames for B scopes in one call."""
+  actions = jnp.where(done, A.Action.SWITCH, actions)
+  states, info = jax.vmap(kinematics.step_scope, in_axes=(None, 0, 0, None))(scene, states, actions, spec)
+  switched = (actions == A.Action.SWITCH) & ~done
+  last = subgoal >= num_subgoals - 1
+  new_done = done | (switched & last)
+  subgoal = jnp.where(switched & ~last, subgoal + 1, subgoal)
+  images, _ = render.render_frames(scene, states.position, states.rotation, params, keys, scales, center, cfg=cfg,
+                                   style="real")
+  return states, subgoal, new_done, info, render.to_uint8(images)
+
+
+class BatchedEnv:
+  """B scopes, each toward its own target in one tree, stepped together in one jitted call."""
+
+  def __init__(self, tree: AirwayTree, cfg: EnvConfig = EnvConfig(), appearance_seed: int = 0):
+    self.single = BronchoEnv(tree, cfg, appearance_seed)  # shares plans, goal views and appearance
+    self.cfg = cfg
+
+  def reset(self, targets: list[str], seed: int = 0, start_offset_mm: float = 0.0,
+            start_tilt_deg: float = 0.0) -> dict[str, np.ndarray]:
+    plans = [self.single.plan_for(t) for t in targets]
+    goals = [self.single.subgoal_views(t) for t in targets]
+    j_max = max(len(g) for g in goals)
+    self.goals = np.stack([np.concatenate([g, np.repeat(g[-1:], j_max - len(g), 0)]) for g in goals])
+    rng = np.random.default_rng(seed)
+    offsets = rng.uniform(-1, 1, (len(targets), 2)) * start_offset_mm
+    tilts = rng.uniform(-1, 1, (len(targets), 2)) * start_tilt_deg
+    self.plans = plans
+    _, _, counts, self.states = stack_plans(plans, offsets, tilts)
+    self.num_subgoals = counts
+    b = len(targets)
+    self.subgoal = jnp.zeros(b, jnp.int32)
+    self.done = jnp.zeros(b, bool)
+    self.t = 0
+    self.key = jax.random.key(seed)
+    return self._observe(self._render_now())
+
+  def _render_now(self) -> np.ndarray:
+    keys = jax.random.split(jax.random.fold_in(self.key, self.t), len(self.plans))
+    scales = jnp.full(len(self.plans), self.single.breath_scale(self.t), jnp.float32)
+    images, _ = render.render_frames(self.single.scene, self.states.position, self.states.rotation,
+                                     self.single.appearance, keys, scales, self.single.carina,
+                                     cfg=self.cfg.render, style="real")
+    return np.asarray(render.to_uint8(images))
+
+  def step(self, actions) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    actions = np.asarray(actions)
+    if actions.shape != (len(self.plans),) or actions.min() < 0 or actions.max() >= A.NUM_ACTIONS:
+      raise ValueError(f"actions must be {len(self.plans)} ints in 0..{A.NUM_ACTIONS - 1}, got {actions!r}")
+    self.t += 1
+    keys = jax.random.split(jax.random.fold_in(self.key, self.t), len(self.plans))
+    scales = jnp.full(len(self.plans), self.single.breath_scale(self.t), jnp.float32)
+    self.states, self.subgoal, self.done, info, images = _batched_step(
+        self.single.scene, self.states, self.subgoal, self.num_subgoals, self.done, jnp.asarray(actions, jnp.int32),
+        self.single.appearance, keys, scales, self.single.carina, spec=self.cfg.scope, cfg=self.cfg.render)
+    return self._observe(np.asarray(images)), {"contact": np.asarray(info.contact), "done": np.asarray(self.done)}
+
+  def _observe(self, images: np.ndarray) -> dict[str, np.ndarray]:
+    sub = np.asarray(self.subgoal)
+    return {"image": images, "goal": self.goals[np.arange(len(sub)), sub],
+            "position": np.asarray(self.states.position), "subgoal_index": sub, "done": np.asarray(self.done)}

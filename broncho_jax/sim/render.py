@@ -30,7 +30,7 @@ class RenderConfig:
   width: int = 85
   height: int = 64
   num_nearest: int = 8        # capsules traced per frame (8 changed images by <= 0.001 in the prototype)
-  refine_steps: int = 2       # sphere-tracing steps from the sharp exit onto the blended surface
+  refine_steps: int = 1       # sphere-tracing steps onto the blended surface; 0 = sharp joints, analytic normals
   blend_mm: float = 1.0       # smooth-min blend at joints (rounded carinas)
   far_mm: float = 120.0       # rays longer than this see the dark lumen
 
@@ -96,12 +96,31 @@ def _union_exit(o, d, scene: Scene, far_mm: float):
   valid = hi > jnp.maximum(lo, 0.0)
   # An interval end is the union's exit if no other piece covers the point just past it.
   covered = (lo[None, :] <= hi[:, None]) & (hi[None, :] > hi[:, None] + 1e-4) & valid[None, :]
-  candidate = valid & ~jnp.any(covered, axis=1) & (hi > 0)
-  return jnp.minimum(jnp.min(jnp.where(candidate, hi, _INF)), far_mm)
+  exits = jnp.where(valid & ~jnp.any(covered, axis=1) & (hi > 0), hi, _INF)
+  piece = jnp.argmin(exits)
+  return jnp.minimum(exits[piece], far_mm), piece
+
+
+def _piece_normal(x, piece, scene: Scene):
+  """Outward normal of the sharp union at x on piece `piece` (< K: end sphere, else frustum)."""
+  k = scene.p0.shape[0]
+  i = piece % k
+  p0, p1, r0, r1 = scene.p0[i], scene.p1[i], scene.r0[i], scene.r1[i]
+  axis = p1 - p0
+  length = jnp.maximum(jnp.linalg.norm(axis), 1e-6)
+  u = axis / length
+  radial = x - p0 - jnp.dot(x - p0, u) * u
+  radial = radial / jnp.maximum(jnp.linalg.norm(radial), 1e-6)
+  cone = radial - (r1 - r0) / length * u       # the wall of a narrowing tube leans towards the axis
+  n = jnp.where(piece < k, x - p1, cone)
+  return n / jnp.maximum(jnp.linalg.norm(n), 1e-6)
 
 
 def _trace_ray(o, d, near: Scene, cfg: RenderConfig):
-  t = _union_exit(o, d, near, cfg.far_mm)
+  t, piece = _union_exit(o, d, near, cfg.far_mm)
+  if cfg.refine_steps == 0:
+    x = o + t * d
+    return t, x, _piece_normal(x, piece, near)
   sdf = functools.partial(lumen_sdf, near, blend_mm=cfg.blend_mm)
 
   def refine(carry, _):
@@ -111,7 +130,7 @@ def _trace_ray(o, d, near: Scene, cfg: RenderConfig):
     value, g = jax.value_and_grad(sdf)(o + t * d)
     return (jnp.minimum(t - jnp.minimum(value, 0.0), cfg.far_mm), g), None
 
-  (t, g), _ = jax.lax.scan(refine, (t, jnp.zeros(3, t.dtype)), None, length=max(cfg.refine_steps, 1))
+  (t, g), _ = jax.lax.scan(refine, (t, jnp.zeros(3, t.dtype)), None, length=cfg.refine_steps)
   x = o + t * d
   n = g / jnp.maximum(jnp.linalg.norm(g), 1e-6)  # outward (into tissue) normal
   return t, x, n

@@ -98,3 +98,19 @@ def test_env_rejects_unknown_actions(small_tree):
   for bad in (7, -1, "sideways", 2.5):
     with pytest.raises(ValueError, match="unknown action"):
       env.step(bad)
+
+
+def test_batched_env_matches_single_env(small_tree):
+  batched = env_lib.BatchedEnv(small_tree)
+  obs = batched.reset(["RB1", "LB10"])
+  assert obs["image"].shape == (2, 64, 85, 3) and obs["goal"].shape == (2, 64, 85, 3)
+  single = env_lib.BronchoEnv(small_tree)
+  single.reset("LB10")
+  actions = [Action.FORWARD, Action.LEFT, Action.FORWARD, Action.UP, Action.SWITCH, Action.FORWARD]
+  for a in actions:
+    obs, info = batched.step([Action.FORWARD, a])
+    single.step(a)
+  np.testing.assert_allclose(obs["position"][1], np.asarray(single.state.position), atol=1e-5)
+  assert obs["subgoal_index"][1] == single.subgoal == 1 and obs["subgoal_index"][0] == 0
+  with pytest.raises(ValueError, match="actions must be"):
+    batched.step([0, 9])

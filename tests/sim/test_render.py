@@ -105,3 +105,17 @@ def test_respiration_scale_equals_rendering_the_scaled_airway(poses):
   np.testing.assert_allclose(np.asarray(d_warp), np.asarray(d_scaled), rtol=1e-3, atol=1e-3)
   _, d_rest = render.render_frames(scene, pos, rot, virt, keys, cfg=CFG, style="virtual")
   assert np.abs(np.asarray(d_rest) - np.asarray(d_warp)).mean() > 0.05
+
+
+def test_fast_mode_with_analytic_normals_is_close(poses):
+  import dataclasses
+  scene, plan = poses
+  pos, rot = plan.subgoal_positions[:4], plan.subgoal_rotations[:4]
+  keys = jax.random.split(jax.random.key(0), 4)
+  virt = appearance.virtual_appearance()
+  smooth, d_smooth = render.render_frames(scene, pos, rot, virt, keys, cfg=CFG, style="virtual")
+  sharp, d_sharp = render.render_frames(scene, pos, rot, virt, keys, cfg=dataclasses.replace(CFG, refine_steps=0),
+                                        style="virtual")
+  # Only the blended joints differ: the walls elsewhere are the same surface with the same normals.
+  assert np.abs(np.asarray(smooth) - np.asarray(sharp)).mean() < 0.02
+  assert np.median(np.abs(np.asarray(d_smooth) - np.asarray(d_sharp))) < 0.01
