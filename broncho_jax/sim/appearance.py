@@ -45,11 +45,11 @@ class Appearance(NamedTuple):
 # Per-domain means (phantom: pale silicone, few painted vessels, glossy; ex vivo: darker, duller tissue;
 # in vivo: red, vascular, wet). Draws jitter these per tree/seed.
 _DOMAIN_BASE = {
-    "phantom": dict(base=(0.92, 0.60, 0.50), mottle=(0.05, -0.02, -0.02), vessel=(0.70, 0.30, 0.30), vs=0.35,
+    "phantom": dict(base=(0.95, 0.58, 0.48), mottle=(0.05, -0.02, -0.02), vessel=(0.70, 0.30, 0.30), vs=0.30,
                     spec=0.35, shin=40.0, gain=1.25, noise=0.01),
-    "exvivo": dict(base=(0.80, 0.45, 0.40), mottle=(0.06, -0.04, -0.03), vessel=(0.55, 0.20, 0.22), vs=0.55,
+    "exvivo": dict(base=(0.85, 0.45, 0.40), mottle=(0.06, -0.04, -0.03), vessel=(0.55, 0.20, 0.22), vs=0.55,
                    spec=0.20, shin=25.0, gain=1.15, noise=0.015),
-    "invivo": dict(base=(0.88, 0.42, 0.32), mottle=(0.08, -0.05, -0.04), vessel=(0.50, 0.15, 0.16), vs=0.75,
+    "invivo": dict(base=(0.92, 0.42, 0.32), mottle=(0.08, -0.05, -0.04), vessel=(0.50, 0.15, 0.16), vs=0.75,
                    spec=0.45, shin=60.0, gain=1.20, noise=0.02),
 }
 DOMAINS = ("phantom", "phantom_synthetic", "exvivo", "invivo")
@@ -71,19 +71,19 @@ def appearance_for_domain(domain: str, seed: int = 0, jitter: float = 1.0) -> Ap
       mottle_rgb=jnp.asarray(spec["mottle"], jnp.float32) * j(0.3),
       vessel_rgb=jnp.asarray(spec["vessel"], jnp.float32),
       vessel_strength=jnp.float32(spec["vs"] * j(0.2)),
-      vessel_width=jnp.float32(0.12 * j(0.2)),
+      vessel_width=jnp.float32(0.09 * j(0.2)),
       wave_k=jnp.asarray(np.stack([k_mottle, k_vessel]), jnp.float32),
       wave_phase=jnp.asarray(rng.uniform(0, 2 * np.pi, (2, _N_WAVES)), jnp.float32),
       light_gain=jnp.float32(spec["gain"] * j(0.1)),
       falloff_mm=jnp.float32(14.0 * j(0.1)),
-      falloff_exp=jnp.float32(2.2 * j(0.08)),
+      falloff_exp=jnp.float32(3.0 * j(0.08)),
       ambient=jnp.float32(0.015),
       specular=jnp.float32(spec["spec"] * j(0.2)),
       shininess=jnp.float32(spec["shin"] * j(0.2)),
       vignette=jnp.float32(0.45 * j(0.15)),
       noise_std=jnp.float32(spec["noise"] * j(0.3)),
       gamma=jnp.float32(1.5),
-      exposure_target=jnp.float32(0.22 * j(0.15)),
+      exposure_target=jnp.float32(0.55 * j(0.15)),
   )
 
 
@@ -94,10 +94,10 @@ def virtual_appearance() -> Appearance:
       base_rgb=jnp.asarray([0.93, 0.70, 0.62], jnp.float32), mottle_rgb=jnp.zeros(3, jnp.float32),
       vessel_rgb=jnp.ones(3, jnp.float32), vessel_strength=jnp.float32(0.0), vessel_width=jnp.float32(0.1),
       wave_k=zeros, wave_phase=jnp.zeros((2, _N_WAVES), jnp.float32), light_gain=jnp.float32(1.0),
-      falloff_mm=jnp.float32(16.0), falloff_exp=jnp.float32(1.6), ambient=jnp.float32(0.02),
+      falloff_mm=jnp.float32(16.0), falloff_exp=jnp.float32(2.4), ambient=jnp.float32(0.01),
       specular=jnp.float32(0.08), shininess=jnp.float32(12.0), vignette=jnp.float32(0.0),
       noise_std=jnp.float32(0.0), gamma=jnp.float32(1.6),
-      exposure_target=jnp.float32(0.25))
+      exposure_target=jnp.float32(0.6))
 
 
 def _random_waves(rng, n, k_min, k_max):
@@ -122,7 +122,10 @@ def shade_real(p: Appearance, t, x, n, dirs, *, far_mm: float):
   cos_i, falloff = _headlight(p, t, n, dirs)
   mottle = _waves(p.wave_k[0], p.wave_phase[0], x)
   ridge = jnp.abs(_waves(p.wave_k[1], p.wave_phase[1], x))
-  vessel = p.vessel_strength * jnp.exp(-(ridge / p.vessel_width) ** 2)
+  # Vessels run only where the low-frequency mottling field is high: sparse, patchy networks rather than
+  # contour lines over the whole wall.
+  patch = jnp.clip(2.0 * mottle - 0.2, 0.0, 1.0)
+  vessel = p.vessel_strength * patch * jnp.exp(-(ridge / p.vessel_width) ** 2)
   albedo = jnp.clip(p.base_rgb + mottle[:, None] * p.mottle_rgb, 0.0, 1.0)
   albedo = albedo * (1.0 - vessel[:, None] * (1.0 - p.vessel_rgb))
   diffuse = albedo * (cos_i * falloff)[:, None] * p.light_gain
@@ -135,7 +138,11 @@ def shade_real(p: Appearance, t, x, n, dirs, *, far_mm: float):
 
 
 def _auto_exposure(linear, target):
-  return jnp.clip(target / (jnp.mean(linear) + 1e-4), 0.25, 8.0)
+  # Metering weighted towards bright pixels (contraharmonic mean, sum L^2 / sum L): the near wall sets the
+  # exposure, as in a scope camera, so deep lumens stay dark instead of being lifted to grey.
+  lum = jnp.mean(linear, axis=-1)
+  metered = jnp.sum(lum * lum) / (jnp.sum(lum) + 1e-6)
+  return jnp.clip(target / (metered + 1e-4), 0.25, 8.0)
 
 
 def shade_virtual(p: Appearance, t, x, n, dirs, *, far_mm: float):

@@ -129,8 +129,8 @@ def _lens_fields(key: jax.Array, h: int, w: int, p: LensParams) -> jax.Array:
   """(H, W, 4): film thickness, droplet displacement (dy, dx), droplet rim. Scene-free.
 
   Computed at half resolution and upsampled: out-of-focus dirt has no sharp edge, it costs a quarter, and
-  the upsampling is a dot, which XLA materialises once instead of recomputing the fields inside each of
-  the 20 gathers and 5 uses that read them.
+  the upsampling is a dot (a resize), which XLA materialises once instead of recomputing the fields
+  inside each of the 20 gathers and 5 uses that read them.
   """
   s = jnp.clip(p.strength, 0.0, 1.0)
   hl, wl = (h + 1) // 2, (w + 1) // 2

@@ -33,6 +33,7 @@ class RenderConfig:
   refine_steps: int = 1       # sphere-tracing steps onto the blended surface; 0 = sharp joints, analytic normals
   blend_mm: float = 1.0       # smooth-min blend at joints (rounded carinas)
   far_mm: float = 120.0       # rays longer than this see the dark lumen
+  escape_mm: float = 25.0     # depth added to rays that leave through a culled tube end
 
   @property
   def camera(self) -> Camera:
@@ -84,7 +85,7 @@ def _frustum_interval(o, d, p0, p1, r0, r1):
   return jnp.maximum(q_lo, slab_lo), jnp.minimum(q_hi, slab_hi)
 
 
-def _union_exit(o, d, scene: Scene, far_mm: float):
+def _union_exit(o, d, scene: Scene, open_end, far_mm: float):
   """Distance along the ray to the first point outside every capsule (the camera is inside the lumen)."""
   # Start spheres are left out: a child's start sphere lies inside its parent's (wider) end sphere, and the
   # root's faces away from the airway. That makes 2K pieces instead of 3K (the pairwise test is quadratic).
@@ -98,7 +99,10 @@ def _union_exit(o, d, scene: Scene, far_mm: float):
   covered = (lo[None, :] <= hi[:, None]) & (hi[None, :] > hi[:, None] + 1e-4) & valid[None, :]
   exits = jnp.where(valid & ~jnp.any(covered, axis=1) & (hi > 0), hi, _INF)
   piece = jnp.argmin(exits)
-  return jnp.minimum(exits[piece], far_mm), piece
+  k = scene.p0.shape[0]
+  # Leaving through the end of a tube whose continuation was culled: the airway goes on out of sight.
+  escaped = (piece < k) & open_end[piece % k]
+  return jnp.minimum(exits[piece], far_mm), piece, escaped
 
 
 def _piece_normal(x, piece, scene: Scene):
@@ -116,11 +120,20 @@ def _piece_normal(x, piece, scene: Scene):
   return n / jnp.maximum(jnp.linalg.norm(n), 1e-6)
 
 
-def _trace_ray(o, d, near: Scene, cfg: RenderConfig):
-  t, piece = _union_exit(o, d, near, cfg.far_mm)
+def _trace_ray(o, d, near: Scene, open_end, cfg: RenderConfig):
+  t, piece, escaped = _union_exit(o, d, near, open_end, cfg.far_mm)
+  # An escaped ray is shaded as a wall facing the camera one `escape_mm` further on: the deep lumen fades
+  # out smoothly instead of ending in a black disc with a hard rim.
+  t_escape = jnp.minimum(t + cfg.escape_mm, cfg.far_mm)
+  t, normal, x = _hit(o, d, t, piece, near, cfg)
+  return jnp.where(escaped, t_escape, t), jnp.where(escaped, o + t_escape * d, x), jnp.where(escaped, d, normal)
+
+
+def _hit(o, d, t, piece, near: Scene, cfg: RenderConfig):
+  """(t, normal, point) on the wall: analytic for sharp joints, else refined onto the blended surface."""
   if cfg.refine_steps == 0:
     x = o + t * d
-    return t, x, _piece_normal(x, piece, near)
+    return t, _piece_normal(x, piece, near), x
   sdf = functools.partial(lumen_sdf, near, blend_mm=cfg.blend_mm)
 
   def refine(carry, _):
@@ -131,9 +144,7 @@ def _trace_ray(o, d, near: Scene, cfg: RenderConfig):
     return (jnp.minimum(t - jnp.minimum(value, 0.0), cfg.far_mm), g), None
 
   (t, g), _ = jax.lax.scan(refine, (t, jnp.zeros(3, t.dtype)), None, length=cfg.refine_steps)
-  x = o + t * d
-  n = g / jnp.maximum(jnp.linalg.norm(g), 1e-6)  # outward (into tissue) normal
-  return t, x, n
+  return t, g / jnp.maximum(jnp.linalg.norm(g), 1e-6), o + t * d  # normal points outward, into tissue
 
 
 def _render_one(scene: Scene, position, rotation, params, key, scale, *, cfg: RenderConfig, style: str, rays_cam,
@@ -142,9 +153,9 @@ def _render_one(scene: Scene, position, rotation, params, key, scale, *, cfg: Re
   # rendering the rest airway from c + (p - c) / scale with distances times `scale`; the texture then stays
   # attached to the tissue, as it should.
   position = center + (position - center) / scale
-  near = nearest_segments(scene, position, cfg.num_nearest)
+  near, open_end = nearest_segments(scene, position, cfg.num_nearest, rotation[:, 2])
   dirs = rays_cam.reshape(-1, 3) @ rotation.T                  # world-frame ray directions (P, 3)
-  t, x, n = jax.vmap(_trace_ray, in_axes=(None, 0, None, None))(position, dirs, near, cfg)
+  t, x, n = jax.vmap(_trace_ray, in_axes=(None, 0, None, None, None))(position, dirs, near, open_end, cfg)
   t = jnp.where(t >= cfg.far_mm - 1e-3, t, t * scale)
   shade = appearance_lib.shade_real if style == "real" else appearance_lib.shade_virtual
   rgb = shade(params, t, x, n, dirs, far_mm=cfg.far_mm)

@@ -22,10 +22,12 @@ _BUCKET = 64
 
 
 class Scene(NamedTuple):
-  p0: jax.Array  # (N, 3) mm
-  p1: jax.Array  # (N, 3) mm
-  r0: jax.Array  # (N,) mm
-  r1: jax.Array  # (N,) mm
+  p0: jax.Array      # (N, 3) mm
+  p1: jax.Array      # (N, 3) mm
+  r0: jax.Array      # (N,) mm
+  r1: jax.Array      # (N,) mm
+  parent: jax.Array  # (N,) int32 row of the parent capsule, -1 root, -2 padding
+  leaf: jax.Array    # (N,) bool: no children in the tree (its end is a real blind end)
 
 
 def scene_from_tree(tree: AirwayTree, bucket: int = _BUCKET) -> Scene:
@@ -35,18 +37,22 @@ def scene_from_tree(tree: AirwayTree, bucket: int = _BUCKET) -> Scene:
   n_pad = int(np.ceil(n / bucket) * bucket) - n
   far = np.tile(np.array([[_FAR_MM, _FAR_MM, _FAR_MM]], np.float32), (n_pad, 1))
   far = far + np.arange(n_pad, dtype=np.float32)[:, None] * 10.0  # distinct, so no degenerate ties
+  parents = np.asarray([b.parent for b in tree.branches] + [-2] * n_pad, np.int32)
+  leaf = np.asarray([not b.children for b in tree.branches] + [True] * n_pad)
   return Scene(
       p0=jnp.asarray(np.concatenate([arrays["p0"], far])),
       p1=jnp.asarray(np.concatenate([arrays["p1"], far + 1.0])),
       r0=jnp.asarray(np.concatenate([arrays["r0"], np.full(n_pad, 0.01, np.float32)])),
       r1=jnp.asarray(np.concatenate([arrays["r1"], np.full(n_pad, 0.01, np.float32)])),
+      parent=jnp.asarray(parents), leaf=jnp.asarray(leaf),
   )
 
 
 def scale_scene(scene: Scene, center, factor) -> Scene:
   """The scene scaled by `factor` about `center` (respiration: 1 + A sin(2 pi t / T))."""
   c = jnp.asarray(center, jnp.float32)
-  return Scene(c + (scene.p0 - c) * factor, c + (scene.p1 - c) * factor, scene.r0 * factor, scene.r1 * factor)
+  return scene._replace(p0=c + (scene.p0 - c) * factor, p1=c + (scene.p1 - c) * factor, r0=scene.r0 * factor,
+                        r1=scene.r1 * factor)
 
 
 def capsule_distances(scene: Scene, x: jax.Array) -> jax.Array:
@@ -78,11 +84,21 @@ def lumen_sdf(scene: Scene, x: jax.Array, blend_mm: float = 1.0) -> jax.Array:
   return smooth_union(capsule_distances(scene, x), blend_mm)
 
 
-def nearest_segments(scene: Scene, position: jax.Array, k: int) -> Scene:
-  """The k capsules nearest to `position` (what one frame's rays need to see)."""
+def nearest_segments(scene: Scene, position: jax.Array, k: int, forward=None,
+                     lookahead_mm: float = 15.0) -> tuple[Scene, jax.Array]:
+  """The k capsules nearest to `position` (what one frame's rays need to see), and which of their ends open
+  into airway that culling left out (k,) bool: a ray leaving through such an end sees lumen, not a wall.
+
+  With `forward`, distance is the smaller of that to the camera and to a point `lookahead_mm` ahead, so the
+  branches the camera looks into win over those behind it.
+  """
   d = capsule_distances(scene, position)
+  if forward is not None:
+    d = jnp.minimum(d, capsule_distances(scene, position + lookahead_mm * forward))
   _, idx = jax.lax.top_k(-d, k)
-  return Scene(scene.p0[idx], scene.p1[idx], scene.r0[idx], scene.r1[idx])
+  near = jax.tree.map(lambda a: a[idx], scene)
+  has_child_here = jnp.any(near.parent[None, :] == idx[:, None], axis=1)
+  return near, ~near.leaf & ~has_child_here
 
 
 def containing_segment(scene: Scene, x) -> jax.Array:

@@ -1,0 +1,251 @@
+"""EfficientNet-B0 in Flax NNX, written for XLA:CPU (the reactive agent's and ViNT's backbone).
+
+The network is the standard B0 (Tan & Le 2019): a 3x3/2 stem, seven stages of MBConv blocks (1x1 expansion,
+depthwise kxk, squeeze-excite, 1x1 projection, identity skip with drop-connect), a 1x1 head to 1280 channels,
+swish everywhere, BatchNorm (eps 1e-3, torch momentum 0.01 = Flax 0.99). Random init by default, as ViNT does.
+Inputs are NHWC floats of any size.
+
+Three choices are made for the CPU (ANCHORS.md measured them):
+- depthwise convs are a sum of k*k shifted multiply-adds instead of a grouped convolution: XLA:CPU's grouped conv
+  is ~10x slower here, forward and backward; the shift form is exact and differentiates through slices and pads;
+- pointwise (1x1) convs are plain dots over the channel axis;
+- for inference `fold_batchnorm` rewrites every conv+BN pair into a conv with a bias (no per-step normalisation).
+
+Padding. `padding_size=None` pads "SAME" for the actual input (at 64x85 the final map is 2x3). The public
+efficientnet_pytorch library used by ViNT pads statically for its nominal 224x224 image instead (every stride-2
+conv gets the pads a 224-wide input needs), which gives 2x2 at 64x85; `padding_size=(224, 224)` reproduces that
+exactly, for imported checkpoints. Both pads agree whenever every stage's input has an even size.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+# The B0 stage table: (repeats, kernel, stride, expand ratio, in channels, out channels); SE ratio 0.25 everywhere.
+B0_STAGES = (
+    (1, 3, 1, 1, 32, 16),
+    (2, 3, 2, 6, 16, 24),
+    (2, 5, 2, 6, 24, 40),
+    (3, 3, 2, 6, 40, 80),
+    (3, 5, 1, 6, 80, 112),
+    (4, 5, 2, 6, 112, 192),
+    (1, 3, 1, 6, 192, 320),
+)
+SE_RATIO = 0.25
+STEM_CHANNELS = 32
+HEAD_CHANNELS = 1280
+
+
+@dataclasses.dataclass(frozen=True)
+class EfficientNetConfig:
+  width: float = 1.0                # channel multiplier (B0 = 1.0)
+  depth: float = 1.0                # repeat multiplier (B0 = 1.0)
+  in_channels: int = 3              # 6 for ViNT's early-fusion goal encoder (frame + goal stacked)
+  drop_connect_rate: float = 0.2    # the last block's rate; block i uses rate * i / num_blocks (as the library)
+  bn_momentum: float = 0.99
+  bn_eps: float = 1e-3
+  padding_size: tuple[int, int] | None = None   # None: dynamic SAME; (224, 224): efficientnet_pytorch's static pads
+  depthwise: str = "shift"          # "shift" (fast on CPU) or "grouped" (lax feature_group_count, the reference)
+
+
+def round_filters(filters: int, width: float, divisor: int = 8) -> int:
+  """Channels after the width multiplier, rounded to a multiple of 8 and never more than 10% down (the TF rule)."""
+  if width == 1.0:
+    return filters
+  scaled = filters * width
+  rounded = max(divisor, int(scaled + divisor / 2) // divisor * divisor)
+  if rounded < 0.9 * scaled:
+    rounded += divisor
+  return int(rounded)
+
+
+def round_repeats(repeats: int, depth: float) -> int:
+  return int(math.ceil(depth * repeats))
+
+
+def same_pads(size: int, kernel: int, stride: int) -> tuple[int, int]:
+  """TF "SAME" pads for one axis (the extra pixel goes after), as XLA and efficientnet_pytorch compute them."""
+  out = -(-size // stride)
+  total = max((out - 1) * stride + kernel - size, 0)
+  return total // 2, total - total // 2
+
+
+def depthwise_conv_shift(x: jax.Array, kernel: jax.Array, stride: int,
+                         pads: Sequence[tuple[int, int]]) -> jax.Array:
+  """Depthwise conv (x NHWC, kernel (kh, kw, C)) as a sum of kh*kw strided slices times per-channel taps.
+
+  Equal to lax.conv_general_dilated with feature_group_count=C; its gradient is slices/pads and reductions,
+  which XLA:CPU fuses into a few loops instead of the slow grouped-conv backward.
+  """
+  kh, kw, _ = kernel.shape
+  xp = jnp.pad(x, ((0, 0), tuple(pads[0]), tuple(pads[1]), (0, 0)))
+  ho = (xp.shape[1] - kh) // stride + 1
+  wo = (xp.shape[2] - kw) // stride + 1
+  out = None
+  for i in range(kh):
+    for j in range(kw):
+      tap = jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + (ho - 1) * stride + 1,
+                                             j + (wo - 1) * stride + 1, xp.shape[3]), (1, stride, stride, 1))
+      term = tap * kernel[i, j]
+      out = term if out is None else out + term
+  return out
+
+
+def depthwise_conv_grouped(x: jax.Array, kernel: jax.Array, stride: int,
+                           pads: Sequence[tuple[int, int]]) -> jax.Array:
+  """The reference depthwise conv: XLA's grouped convolution."""
+  kh, kw, c = kernel.shape
+  return jax.lax.conv_general_dilated(
+      x, kernel.reshape(kh, kw, 1, c), (stride, stride), [tuple(p) for p in pads],
+      dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=c)
+
+
+def swish(x: jax.Array) -> jax.Array:
+  return x * jax.nn.sigmoid(x)
+
+
+class ConvBN(nnx.Module):
+  """One convolution ("full" kxk, "pointwise" 1x1 as a dot, or "depthwise") followed by BatchNorm.
+
+  `fold_batchnorm()` turns it into a conv with a bias and no BN; running-average outputs stay the same.
+  `nominal_hw` is the input size the static pads are computed for (None: the actual input, i.e. SAME).
+  `pad_rule` "same" follows TF/XLA; "symmetric" pads (k-1)//2 on both sides (torchvision, for MobileNetV2).
+  """
+
+  def __init__(self, cin: int, cout: int, kind: str, kernel: int = 1, stride: int = 1, *,
+               bn_momentum: float, bn_eps: float, nominal_hw: tuple[int, int] | None = None,
+               pad_rule: str = "same", depthwise: str = "shift", rngs: nnx.Rngs):
+    self.kind, self.k, self.stride, self.pad_rule, self.depthwise = kind, kernel, stride, pad_rule, depthwise
+    self.nominal_hw = None if nominal_hw is None else tuple(int(v) for v in nominal_hw)
+    key = rngs.params()
+    # He-normal with fan-out, as the TF EfficientNet initialises its convs (the torch library leaves torch's default).
+    if kind == "full":
+      shape, fan_out = (kernel, kernel, cin, cout), kernel * kernel * cout
+    elif kind == "pointwise":
+      shape, fan_out = (cin, cout), cout
+    elif kind == "depthwise":
+      assert cin == cout, "depthwise convs keep the channel count"
+      shape, fan_out = (kernel, kernel, cout), kernel * kernel
+    else:
+      raise ValueError(f"unknown conv kind {kind!r}")
+    self.kernel = nnx.Param(jax.random.normal(key, shape, jnp.float32) * math.sqrt(2.0 / fan_out))
+    self.bias: nnx.Param | None = nnx.data(None)   # data, not static: folding assigns a Param later
+    self.bn: nnx.BatchNorm | None = nnx.BatchNorm(cout, momentum=bn_momentum, epsilon=bn_eps, rngs=rngs)
+
+  def pads(self, hw: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
+    if self.pad_rule == "symmetric":
+      p = (self.k - 1) // 2
+      return (p, p), (p, p)
+    ref = hw if self.nominal_hw is None else self.nominal_hw
+    return same_pads(ref[0], self.k, self.stride), same_pads(ref[1], self.k, self.stride)
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    w = self.kernel[...]
+    if self.kind == "pointwise":
+      y = x @ w
+    elif self.kind == "depthwise":
+      conv = depthwise_conv_shift if self.depthwise == "shift" else depthwise_conv_grouped
+      y = conv(x, w, self.stride, self.pads(x.shape[1:3]))
+    else:
+      y = jax.lax.conv_general_dilated(x, w, (self.stride, self.stride), self.pads(x.shape[1:3]),
+                                       dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    if self.bn is not None:
+      return self.bn(y)
+    return y + self.bias[...]
+
+  def fold_batchnorm(self) -> None:
+    """Folds the BN running statistics into the kernel (scales the output-channel axis) and a bias."""
+    if self.bn is None:
+      return
+    bn = self.bn
+    scale = bn.scale[...] * jax.lax.rsqrt(bn.var[...] + bn.epsilon)
+    self.kernel = nnx.Param(self.kernel[...] * scale)   # output channels are the last axis for every kind
+    self.bias = nnx.Param(bn.bias[...] - bn.mean[...] * scale)
+    self.bn = None
+
+
+class MBConv(nnx.Module):
+  """Mobile inverted bottleneck with squeeze-excite (the EfficientNet block)."""
+
+  def __init__(self, cin: int, cout: int, kernel: int, stride: int, expand: int, drop_rate: float,
+               nominal_hw: tuple[int, int] | None, cfg: EfficientNetConfig, *, rngs: nnx.Rngs):
+    mid = cin * expand
+    bn = dict(bn_momentum=cfg.bn_momentum, bn_eps=cfg.bn_eps)
+    self.expand = ConvBN(cin, mid, "pointwise", rngs=rngs, **bn) if expand != 1 else None
+    self.dw = ConvBN(mid, mid, "depthwise", kernel, stride, nominal_hw=nominal_hw, depthwise=cfg.depthwise,
+                     rngs=rngs, **bn)
+    squeezed = max(1, int(cin * SE_RATIO))   # from the block's input width, as in the reference
+    self.se_reduce = nnx.Linear(mid, squeezed, rngs=rngs)
+    self.se_expand = nnx.Linear(squeezed, mid, rngs=rngs)
+    self.project = ConvBN(mid, cout, "pointwise", rngs=rngs, **bn)
+    self.skip = stride == 1 and cin == cout
+    # Drop-connect drops the whole residual branch per sample (stochastic depth), hence the broadcast mask.
+    self.drop = (nnx.Dropout(drop_rate, broadcast_dims=(1, 2, 3), rngs=rngs)
+                 if self.skip and drop_rate > 0 else None)
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    h = swish(self.expand(x)) if self.expand is not None else x
+    h = swish(self.dw(h))
+    s = swish(self.se_reduce(jnp.mean(h, axis=(1, 2))))
+    h = h * jax.nn.sigmoid(self.se_expand(s))[:, None, None, :]
+    h = self.project(h)
+    if not self.skip:
+      return h
+    if self.drop is not None:
+      h = self.drop(h)
+    return x + h
+
+
+class EfficientNet(nnx.Module):
+  """The B0 feature extractor: `__call__` returns the head's (B, h, w, 1280*width) map, `features` its mean."""
+
+  def __init__(self, cfg: EfficientNetConfig = EfficientNetConfig(), *, rngs: nnx.Rngs):
+    self.cfg = cfg
+    bn = dict(bn_momentum=cfg.bn_momentum, bn_eps=cfg.bn_eps)
+    hw = cfg.padding_size
+    stem = round_filters(STEM_CHANNELS, cfg.width)
+    self.stem = ConvBN(cfg.in_channels, stem, "full", 3, 2, nominal_hw=hw, rngs=rngs, **bn)
+    hw = _down(hw, 2)
+    plan = []
+    cin = stem
+    for repeats, k, s, e, _, cout in B0_STAGES:
+      cout = round_filters(cout, cfg.width)
+      for r in range(round_repeats(repeats, cfg.depth)):
+        plan.append((cin if r == 0 else cout, cout, k, s if r == 0 else 1, e))
+      cin = cout
+    blocks = []
+    for idx, (bi, bo, k, s, e) in enumerate(plan):
+      blocks.append(MBConv(bi, bo, k, s, e, cfg.drop_connect_rate * idx / len(plan), hw, cfg, rngs=rngs))
+      hw = _down(hw, s)
+    self.blocks = nnx.List(blocks)
+    self.out_channels = round_filters(HEAD_CHANNELS, cfg.width)
+    self.head = ConvBN(cin, self.out_channels, "pointwise", rngs=rngs, **bn)
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    x = swish(self.stem(x))
+    for block in self.blocks:
+      x = block(x)
+    return swish(self.head(x))
+
+  def features(self, x: jax.Array) -> jax.Array:
+    """Global-average-pooled features (B, out_channels)."""
+    return jnp.mean(self(x), axis=(1, 2))
+
+
+def _down(hw: tuple[int, int] | None, stride: int) -> tuple[int, int] | None:
+  return None if hw is None else (-(-hw[0] // stride), -(-hw[1] // stride))
+
+
+def fold_batchnorm(model: nnx.Module) -> nnx.Module:
+  """A copy of `model` with every ConvBN folded (inference only: BN then uses its running statistics)."""
+  folded = nnx.clone(model)
+  for _, module in folded.iter_modules():
+    if isinstance(module, ConvBN):
+      module.fold_batchnorm()
+  folded.eval()
+  return folded

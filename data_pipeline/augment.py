@@ -1,0 +1,162 @@
+"""Label-preserving image augmentation for policy examples and world-model windows (numpy + OpenCV).
+
+Every draw comes from the `np.random.Generator` passed in; the pipeline seeds it from (seed, source, epoch,
+episode, step), so an example's augmentation is a pure function of the run seed and the example, whatever
+the shuffle order, shard or worker count.
+
+What is transformed, and why:
+- Observation frames (the P+1 history, or a world model's context + future) all get one draw of every
+  parameter: the frames come from one camera moments apart, and jittering them independently would invent
+  motion the policy (or world model) would learn to read.
+- Photometric jitter (brightness, contrast, saturation, gamma) goes to observations only. The goal is a
+  virtual subgoal rendered by the planner; at run time it is always that clean render, never a camera image.
+- The small affine (rotation, scale, translation) also goes to observations only by default
+  (`affine_goal=False`): it stands in for the real mismatch between the camera and the virtual render
+  (registration, calibration, roll), so the policy learns to tolerate it. A few degrees / pixels are far
+  below the displacement that decides between bending and advancing, so the expert label stays valid.
+  Set `affine_goal=True` to move the goal with the observation (only the appearance then varies).
+- Flips mirror observations AND goal and swap the labels, because they change what the action means:
+  a horizontal flip turns a bend LEFT into a bend RIGHT (the horizontal bend is about the camera y axis,
+  `sim/kinematics.py`), a vertical flip turns UP into DOWN. The intrinsics' principal point sits slightly off
+  centre, so a flipped frame is a mirrored world seen through a near-identical camera.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import cv2
+import numpy as np
+
+from broncho_jax.actions import Action
+from broncho_jax.sim.camera import MODEL_HEIGHT, MODEL_WIDTH
+
+FRAME_KEYS = ("obs", "context", "future")  # stacks of camera frames (T, H, W, 3)
+_HFLIP = np.arange(len(Action))
+_HFLIP[[Action.LEFT, Action.RIGHT]] = [Action.RIGHT, Action.LEFT]
+_VFLIP = np.arange(len(Action))
+_VFLIP[[Action.UP, Action.DOWN]] = [Action.DOWN, Action.UP]
+_LUMA = np.asarray([0.299, 0.587, 0.114], np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentParams:
+  """Strengths (0 disables a term). Photometric terms are half-widths of uniform draws."""
+  brightness: float = 0.08      # additive, fraction of full scale
+  contrast: float = 0.15        # multiplicative about the frame mean: 1 +- contrast
+  saturation: float = 0.15      # blend with luma: 1 +- saturation
+  gamma: float = 0.15           # exponent exp(+-gamma)
+  rotate_deg: float = 3.0
+  scale: float = 0.03           # zoom 1 +- scale
+  translate_px: float = 2.0     # at 85x64
+  hflip_p: float = 0.5
+  vflip_p: float = 0.0          # off by default: gravity / the scope's up direction may carry information
+  affine_goal: bool = False
+
+  @classmethod
+  def from_config(cls, cfg) -> "AugmentParams":
+    return cls(**{f.name: type(f.default)(cfg[f.name]) for f in dataclasses.fields(cls) if f.name in cfg})
+
+
+def fit_model_size(frames: np.ndarray) -> np.ndarray:
+  """Resizes (..., H, W, 3) uint8 frames to the model's 64x85 if they were stored at another size."""
+  if frames.shape[-3:-1] == (MODEL_HEIGHT, MODEL_WIDTH):
+    return frames
+  shrink = frames.shape[-3] > MODEL_HEIGHT or frames.shape[-2] > MODEL_WIDTH
+  interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR  # area averaging avoids aliasing when shrinking
+  flat = frames.reshape((-1,) + frames.shape[-3:])
+  out = np.stack([cv2.resize(f, (MODEL_WIDTH, MODEL_HEIGHT), interpolation=interp) for f in flat])
+  return out.reshape(frames.shape[:-3] + out.shape[1:])
+
+
+def fit_example(example: dict[str, Any]) -> dict[str, Any]:
+  """Every image field of an example at model size (a no-op for datasets stored at 64x85)."""
+  out = dict(example)
+  for key in FRAME_KEYS + ("goal",):
+    if key in out:
+      out[key] = fit_model_size(out[key])
+  return out
+
+
+def swap_labels(example: dict[str, Any], table: np.ndarray) -> dict[str, Any]:
+  """Relabels actions through a permutation table (an involution: LEFT<->RIGHT or UP<->DOWN)."""
+  out = dict(example)
+  for key in ("action", "actions"):
+    if key in out:
+      out[key] = table[out[key]].astype(np.asarray(out[key]).dtype)
+  if "acceptable" in out:
+    # acceptable[a] is whether action a is fine; after the flip action table[a] is, so permute by the inverse.
+    out["acceptable"] = np.asarray(out["acceptable"])[np.argsort(table)]
+  return out
+
+
+def flip_example(example: dict[str, Any], horizontal: bool) -> dict[str, Any]:
+  """Mirrors every image (observations and goal) and swaps the labels that the mirror changes."""
+  axis = -2 if horizontal else -3
+  out = swap_labels(example, _HFLIP if horizontal else _VFLIP)
+  for key in FRAME_KEYS + ("goal",):
+    if key in out:
+      out[key] = np.ascontiguousarray(np.flip(out[key], axis=axis))
+  return out
+
+
+def _affine_matrix(rng: np.random.Generator, p: AugmentParams, height: int, width: int) -> np.ndarray:
+  angle = rng.uniform(-p.rotate_deg, p.rotate_deg)
+  zoom = 1.0 + rng.uniform(-p.scale, p.scale)
+  m = cv2.getRotationMatrix2D(((width - 1) / 2.0, (height - 1) / 2.0), angle, zoom)
+  m[:, 2] += rng.uniform(-p.translate_px, p.translate_px, size=2)
+  return m
+
+
+def _warp(frames: np.ndarray, m: np.ndarray) -> np.ndarray:
+  h, w = frames.shape[-3:-1]
+  # Reflected borders: black corners would be a trivial cue that an image was augmented.
+  return np.stack([cv2.warpAffine(f, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+                   for f in frames])
+
+
+def _photometric(frames: np.ndarray, rng: np.random.Generator, p: AugmentParams) -> np.ndarray:
+  """One draw of brightness/contrast/saturation/gamma, applied to every frame of the stack."""
+  b = rng.uniform(-p.brightness, p.brightness)
+  c = 1.0 + rng.uniform(-p.contrast, p.contrast)
+  s = 1.0 + rng.uniform(-p.saturation, p.saturation)
+  g = float(np.exp(rng.uniform(-p.gamma, p.gamma)))
+  x = frames.astype(np.float32) * (1.0 / 255.0)
+  luma = x @ _LUMA
+  x = luma[..., None] + s * (x - luma[..., None])
+  mean = luma.mean(axis=(-2, -1), keepdims=True)[..., None]  # per frame, so contrast keeps each frame's level
+  x = mean + c * (x - mean) + b
+  x = np.clip(x, 0.0, 1.0) ** g
+  return np.rint(x * 255.0).astype(np.uint8)
+
+
+def augment_example(example: dict[str, Any], rng: np.random.Generator, p: AugmentParams) -> dict[str, Any]:
+  """The augmented copy of one example (policy or world-model window); labels keep their meaning.
+
+  The draws happen in a fixed order whatever strengths are zero, so changing one strength does not reshuffle
+  the others' randomness.
+  """
+  out = fit_example(example)
+  frame_keys = [k for k in FRAME_KEYS if k in out]
+  if not frame_keys:
+    raise ValueError(f"example has none of the frame fields {FRAME_KEYS}: {sorted(out)}")
+  h, w = out[frame_keys[0]].shape[-3:-1]
+  m = _affine_matrix(rng, p, h, w)
+  photo_seed = rng.integers(2**63)
+  do_h, do_v = rng.random() < p.hflip_p, rng.random() < p.vflip_p
+
+  sizes = [len(out[k]) for k in frame_keys]
+  frames = np.concatenate([out[k] for k in frame_keys])  # one stack: identical treatment for all frames
+  if p.rotate_deg or p.scale or p.translate_px:
+    frames = _warp(frames, m)
+    if p.affine_goal and "goal" in out:
+      out["goal"] = _warp(out["goal"][None], m)[0]
+  if p.brightness or p.contrast or p.saturation or p.gamma:
+    frames = _photometric(frames, np.random.default_rng(photo_seed), p)
+  for key, part in zip(frame_keys, np.split(frames, np.cumsum(sizes)[:-1])):
+    out[key] = part
+  if do_h:
+    out = flip_example(out, horizontal=True)
+  if do_v:
+    out = flip_example(out, horizontal=False)
+  return out

@@ -1,0 +1,125 @@
+"""`broncho bench data`: the training input pipeline's examples/s on this machine, and the dataset write rate.
+
+The dataset is built here, in a temporary directory, from synthetic episodes whose frames look like an
+airway view (a dark lumen drifting over smooth, mildly noisy mucosa), so PNG sizes and decode costs are
+near those of rendered frames; pure noise would compress ~4x worse and understate the rate. The pipeline is
+timed as a trainer runs it (training split, shuffle, mixture of two components, augmentation, batching) with
+0 workers and with `workers` spawned processes; the faster setting is reported. The first batches (worker
+start-up, file opening) are excluded.
+
+Spawned workers re-import the main module: call this under an `if __name__ == "__main__":` guard
+(the `broncho` console script has one).
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from typing import Any, Iterator
+
+import cv2
+import numpy as np
+import tensorflow_datasets as tfds
+from etils import epath
+
+from broncho_jax.actions import NUM_ACTIONS
+from broncho_jax.sim.camera import MODEL_HEIGHT, MODEL_WIDTH
+from data_pipeline import pipeline, tfds_io
+
+
+class BenchSteps(tfds_io.StepDatasetBuilder):
+  """Synthetic airway-like episodes for the data pipeline benchmark."""
+
+  # TFDS locates a builder's code through `importlib_resources` when the builder lives in a package module;
+  # that backport is not installed (TFDS only requires it below Python 3.9), so the lookup raises
+  # ModuleNotFoundError. The code path only serves to find a checksums file, which we have none of.
+  @tfds.core.utils.classproperty
+  @classmethod
+  def code_path(cls) -> epath.Path:
+    return epath.Path(__file__)
+
+
+def _frame(rng: np.random.Generator, centre: np.ndarray, radius: float, clean: bool) -> np.ndarray:
+  yy, xx = np.mgrid[0:MODEL_HEIGHT, 0:MODEL_WIDTH].astype(np.float32)
+  r2 = ((xx - centre[0]) ** 2 + (yy - centre[1]) ** 2) / radius**2
+  shade = 0.25 + 0.75 * (1.0 - np.exp(-r2))  # dark lumen, bright wall
+  tint = np.asarray([0.85, 0.45, 0.40], np.float32)
+  if not clean:  # "real" style: low-frequency mucosa texture and sensor noise
+    texture = cv2.resize(rng.uniform(0.8, 1.2, (6, 8)).astype(np.float32), (MODEL_WIDTH, MODEL_HEIGHT),
+                         interpolation=cv2.INTER_CUBIC)
+    shade = shade * texture
+  img = shade[..., None] * tint * 255.0
+  if not clean:
+    img = img + rng.normal(0.0, 3.0, img.shape)
+  return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def synthetic_episodes(num_episodes: int, length: int, seed: int = 0,
+                       domain: str = "phantom") -> Iterator[dict[str, Any]]:
+  """Schema-valid numpy episodes (`schema.EPISODE_STEP_FIELDS`) with airway-like frames."""
+  rng = np.random.default_rng(seed)
+  for e in range(num_episodes):
+    start = rng.uniform([20, 15], [65, 49])
+    drift = rng.normal(0.0, 1.0, (length, 2)).cumsum(0)
+    centres = np.clip(start + drift, [5, 5], [MODEL_WIDTH - 5, MODEL_HEIGHT - 5])
+    radius = rng.uniform(8, 16)
+    image = np.stack([_frame(rng, c, radius, clean=False) for c in centres])
+    goal = np.stack([_frame(rng, c + 2.0, radius, clean=True) for c in centres])
+    action = rng.integers(0, NUM_ACTIONS, length)
+    acceptable = np.zeros((length, NUM_ACTIONS), bool)
+    acceptable[np.arange(length), action] = True
+    first, last = np.zeros(length, bool), np.zeros(length, bool)
+    first[0], last[-1] = True, True
+    yield {"observation/image": image, "observation/goal": goal,
+           "observation/pose": np.zeros((length, 7), np.float32), "action": action, "executed_action": action,
+           "acceptable": acceptable, "is_first": first, "is_last": last,
+           "generation": np.arange(length) // 5, "subgoal_index": np.arange(length) // 5,
+           "contact": np.zeros(length, bool), "domain": domain, "tree_id": f"bench{seed}",
+           "target": "RB1", "trajectory_id": f"bench{seed}-{e}", "source": "bench"}
+
+
+def _examples_per_s(config, warmup: int, batches: int) -> float:
+  it = iter(pipeline.make_pipeline(config))
+  for _ in range(warmup):
+    next(it)
+  t0 = time.perf_counter()
+  for _ in range(batches):
+    next(it)
+  rate = batches * config.batch_size / (time.perf_counter() - t0)
+  del it  # shuts spawned workers down before the next setting is timed
+  return rate
+
+
+def run_data_benchmark(num_episodes: int = 24, episode_length: int = 40, batch_size: int = 32,
+                       batches: int = 40, warmup: int = 3, workers: int = 2, history: int = 1,
+                       workdir: str | None = None) -> dict[str, float | int]:
+  """{"pipeline_examples_per_s", "workers", "build_examples_per_s"} measured on this machine.
+
+  `pipeline_examples_per_s` is the faster of 0 and `workers` worker processes; `workers` says which.
+  """
+  # Generated before the clock starts: the builder's rate is encoding + writing, not our fake renderer.
+  episodes = list(synthetic_episodes(num_episodes, episode_length, seed=0))
+  second = list(synthetic_episodes(max(num_episodes // 4, 2), episode_length, seed=1, domain="exvivo"))
+  with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+    t0 = time.perf_counter()
+    main = tfds_io.build_step_dataset(
+        BenchSteps, tfds_io.StepBuilderConfig(name="main", episodes_fn=lambda: iter(episodes)), tmp)
+    build_s = time.perf_counter() - t0
+    extra = tfds_io.build_step_dataset(
+        BenchSteps, tfds_io.StepBuilderConfig(name="extra", episodes_fn=lambda: iter(second)), tmp)
+
+    cfg = pipeline.default_config()
+    cfg.mixture = [{"name": "phantom_manual", "path": main.data_dir, "weight": 0.8},
+                   {"name": "exvivo", "path": extra.data_dir, "weight": 0.2}]
+    cfg.batch_size, cfg.history, cfg.shard_index, cfg.shard_count = batch_size, history, 0, 1
+    rates = {}
+    for w in sorted({0, workers}):
+      cfg.workers = w
+      rates[w] = _examples_per_s(cfg, warmup, batches)
+  best = max(rates, key=rates.get)
+  return {"pipeline_examples_per_s": float(rates[best]), "workers": int(best),
+          "build_examples_per_s": float(num_episodes * episode_length / build_s)}
+
+
+if __name__ == "__main__":
+  import json
+  print(json.dumps(run_data_benchmark()))
