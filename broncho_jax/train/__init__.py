@@ -1,0 +1,1 @@
+"""The shared training core: every model family (reactive agent, GNM, CycleGAN, VAE, DiT) trains through it."""

@@ -1,0 +1,80 @@
+"""Multi-controller JAX set-up, the data-parallel mesh, and moving host batches onto it.
+
+The engine is JAX's own multi-controller runtime: the same program runs in every process;
+`jax.distributed.initialize` is called only when a cluster is detected (SLURM with more than one task,
+a Kubernetes indexed job, or explicit JAX_COORDINATOR_ADDRESS), so one host needs nothing. The mesh is 1-D
+('data'): on a 2-D mesh with the batch on one axis, depthwise-conv weight gradients were seen multiplied by
+the other axis size, so the batch is always sharded over every mesh axis.
+"""
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec as P
+
+DATA_AXIS = "data"
+
+
+def cluster_detected() -> bool:
+  if os.environ.get("JAX_COORDINATOR_ADDRESS"):
+    return True
+  if int(os.environ.get("SLURM_NTASKS", "1")) > 1 and os.environ.get("SLURM_JOB_ID"):
+    return True
+  return bool(os.environ.get("JOB_COMPLETION_INDEX")) and int(os.environ.get("JAX_NUM_PROCESSES", "1")) > 1
+
+
+def maybe_initialize(coordinator: str | None = None, num_processes: int | None = None,
+                     process_id: int | None = None) -> bool:
+  """Initialises jax.distributed if asked to (arguments) or if a cluster is detected. Returns whether it did."""
+  if jax.distributed.is_initialized():
+    return True
+  if coordinator is not None:
+    jax.distributed.initialize(coordinator, num_processes, process_id)
+    return True
+  if cluster_detected():
+    address = os.environ.get("JAX_COORDINATOR_ADDRESS")
+    if address:
+      jax.distributed.initialize(address, int(os.environ["JAX_NUM_PROCESSES"]), int(os.environ["JAX_PROCESS_ID"]))
+    else:
+      jax.distributed.initialize()  # SLURM / Kubernetes auto-detection
+    return True
+  return False
+
+
+def make_mesh(num_devices: int | None = None) -> Mesh:
+  """A 1-D data mesh over `num_devices` (default: all devices of all processes), Auto axis type."""
+  devices = jax.devices()
+  n = len(devices) if num_devices is None else int(num_devices)
+  if n > len(devices):
+    raise ValueError(f"asked for a mesh of {n} devices, only {len(devices)} exist")
+  return jax.make_mesh((n,), (DATA_AXIS,), axis_types=(AxisType.Auto,), devices=devices[:n])
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+  return NamedSharding(mesh, P())
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+  return NamedSharding(mesh, P(DATA_AXIS))
+
+
+def put_batch(batch, mesh: Mesh):
+  """A host batch (this process's shard, leading axis = local batch) as global arrays sharded over 'data'."""
+  sharding = batch_sharding(mesh)
+
+  def put(x):
+    x = np.asarray(x)
+    if jax.process_count() == 1:
+      return jax.device_put(x, sharding)
+    return jax.make_array_from_process_local_data(sharding, x)
+
+  return jax.tree.map(put, batch)
+
+
+def check_batch_size(global_batch: int, mesh: Mesh) -> int:
+  """Per-process batch size; the global batch must split evenly over devices and processes."""
+  if global_batch % mesh.devices.size:
+    raise ValueError(f"batch size {global_batch} does not divide over {mesh.devices.size} devices")
+  return global_batch // jax.process_count()

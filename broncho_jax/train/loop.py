@@ -1,0 +1,141 @@
+"""The one train loop: mesh, input, model, shard, update step, checkpoint, evals (big_vision's sections).
+
+`train(config, workdir, task)` writes `config.json`, appends metrics to `metrics.jsonl` (and TensorBoard),
+checkpoints state + data-iterator state with orbax, and resumes automatically when the work directory holds
+a checkpoint. `config.replicas` trains N replicas (seeds and/or learning rates) in one vmapped, jitted step.
+A task supplies the model, the loss, its input iterator and its evaluation (see `state.Task`).
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from broncho_jax.train import checkpoint as ckpt_lib
+from broncho_jax.train import distributed, metrics as metrics_lib, optim, state as state_lib
+
+
+def _replica_specs(config) -> list[tuple[int, float]]:
+  """(seed, learning-rate scale) per replica from config.replicas.{seeds, lrs} (JSON lists); default one."""
+  rep = config.get("replicas", None)
+  seeds = list(rep.get("seeds", []) or []) if rep is not None else []
+  lrs = list(rep.get("lrs", []) or []) if rep is not None else []
+  n = max(len(seeds), len(lrs), 1)
+  seeds = seeds or [int(config.seed) + i for i in range(n)]
+  lrs = lrs or [float(config.opt.lr)] * n
+  if len(seeds) != len(lrs):
+    raise ValueError(f"config.replicas: {len(seeds)} seeds but {len(lrs)} learning rates")
+  return [(int(s), float(lr) / float(config.opt.lr)) for s, lr in zip(seeds, lrs)]
+
+
+def write_config(config, workdir: str) -> None:
+  if jax.process_index() == 0:
+    os.makedirs(workdir, exist_ok=True)
+    with open(os.path.join(workdir, "config.json"), "w") as f:
+      f.write(config.to_json_best_effort(indent=2) if hasattr(config, "to_json_best_effort")
+              else json.dumps(dict(config), indent=2, default=str))
+
+
+def build(config, task):
+  """(graphdef, initial state (stacked if replicas), jitted train step, jitted eval step, mesh, n_replicas)."""
+  mesh = distributed.make_mesh(config.get("num_devices", None))
+  opt_cfg = config.opt
+  opt_cfg.total_steps = int(config.train.steps)
+  tx = optim.make_optimizer(opt_cfg)
+  specs = _replica_specs(config)
+  ema = float(config.opt.get("ema_decay", 0.0)) > 0
+  built = [state_lib.init_state(task, config, tx, seed, scale, ema) for seed, scale in specs]
+  graphdef = built[0][0]
+  states = [s for _, s in built]
+  step_fn = state_lib.make_train_step(task, graphdef, tx, float(config.opt.get("ema_decay", 0.0)))
+  eval_fn = state_lib.make_eval_step(task, graphdef, use_ema=ema)
+  if len(specs) > 1:
+    state = state_lib.stack_states(states)
+    step_fn = jax.vmap(step_fn, in_axes=(0, None))  # every replica sees the same batches
+  else:
+    state = states[0]
+  rep = distributed.replicated(mesh)
+  state = jax.device_put(state, rep)
+  train_step = jax.jit(step_fn, out_shardings=(rep, rep))
+  eval_step = jax.jit(eval_fn)
+  return graphdef, state, train_step, eval_step, mesh, len(specs)
+
+
+def _mean(acc: list[dict]) -> dict:
+  keys = acc[0].keys()
+  return {k: np.mean([np.asarray(m[k]) for m in acc], axis=0) for k in keys}
+
+
+def _flatten_replicas(prefix: str, values: dict, n: int) -> dict:
+  out = {}
+  for k, v in values.items():
+    v = np.asarray(v)
+    if n > 1 and v.ndim >= 1 and v.shape[0] == n:
+      for i in range(n):
+        out[f"{prefix}/{k}/replica{i}"] = v[i]
+      out[f"{prefix}/{k}"] = v.mean(axis=0)
+    else:
+      out[f"{prefix}/{k}"] = v
+  return out
+
+
+def train(config, workdir: str, task, progress: bool = True, stop_after: int | None = None) -> dict[str, Any]:
+  """Trains `task` per `config` in `workdir` (resuming if it holds a checkpoint); returns the last metrics.
+
+  `stop_after` ends this invocation after that many steps without a final checkpoint, as a pre-empted job
+  would (time-boxed cluster slots re-queue the same command; it resumes from the last checkpoint).
+  """
+  distributed.maybe_initialize()
+  write_config(config, workdir)
+  graphdef, state, train_step, eval_step, mesh, n_rep = build(config, task)
+  local_batch = distributed.check_batch_size(int(config.input.batch_size), mesh)
+  train_iter = task.train_iterator(config, local_batch, jax.process_index(), jax.process_count())
+  tc = config.train
+  ckpt = ckpt_lib.Checkpointer(os.path.join(workdir, "checkpoints"), keep=int(tc.get("keep", 3)),
+                               save_every=int(tc.get("ckpt_every", 1000)), async_save=bool(tc.get("async", True)))
+  start = 0
+  if ckpt.latest_step() is not None:
+    state = ckpt.restore(ckpt_lib.abstract_like(state), train_iter)
+    start = int(np.asarray(state.step).reshape(-1)[0])
+  writer = metrics_lib.MetricWriter(workdir, tensorboard=bool(tc.get("tensorboard", True)))
+  total = int(tc.steps)
+  bar = metrics_lib.Progress(total, start, desc=f"train {getattr(task, 'name', '')}", enabled=progress)
+  acc, last, t0 = [], {}, time.perf_counter()
+  log_every, eval_every = int(tc.get("log_every", 50)), int(tc.get("eval_every", 0))
+  end = total if stop_after is None else min(total, start + int(stop_after))
+  for step in range(start, end):
+    batch = distributed.put_batch(next(train_iter), mesh)
+    state, m = train_step(state, batch)
+    acc.append(m)
+    done = step + 1
+    if done % log_every == 0 or done == total:
+      m_host = _mean(jax.device_get(acc))
+      dt = time.perf_counter() - t0
+      logged = _flatten_replicas("train", m_host, n_rep)
+      logged["train/samples_per_s"] = len(acc) * int(config.input.batch_size) / max(dt, 1e-9)
+      last = writer.write(done, logged)
+      bar.update(len(acc), loss=float(np.mean(m_host["loss"])))
+      acc, t0 = [], time.perf_counter()
+    if eval_every and (done % eval_every == 0 or done == total) and hasattr(task, "evaluate"):
+      last.update(writer.write(done, evaluate(task, config, state, eval_step, mesh, n_rep)))
+    ckpt.save(done, state, train_iter, force=(done == total))
+  bar.close()
+  ckpt.close()
+  writer.close()
+  return {"step": total, "metrics": last, "state": state, "graphdef": graphdef}
+
+
+def evaluate(task, config, state, eval_step, mesh, n_rep: int) -> dict:
+  """Runs the task's evaluations (per replica); names come back as eval/<name>/<metric>[/replicaI]."""
+  if n_rep == 1:
+    return task.evaluate(config, lambda batch: jax.device_get(eval_step(state, distributed.put_batch(batch, mesh))))
+  out: dict[str, Any] = {}
+  for i in range(n_rep):
+    rep_state = state_lib.unstack_state(state, i)
+    res = task.evaluate(config, lambda b, s=rep_state: jax.device_get(eval_step(s, distributed.put_batch(b, mesh))))
+    out.update({f"{k}/replica{i}": v for k, v in res.items()})
+  return out

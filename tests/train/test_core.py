@@ -1,0 +1,87 @@
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from broncho_jax.train import loop, metrics
+from tests.train.toy_task import ToyTask, toy_config
+
+
+def _plain(tree):
+  """Arrays with typed PRNG keys turned into their key data, for comparison."""
+  return jax.tree.map(lambda x: np.asarray(jax.random.key_data(x) if jax.dtypes.issubdtype(
+      x.dtype, jax.dtypes.prng_key) else x), tree)
+
+
+def _params(result):
+  return jax.tree.map(np.asarray, jax.device_get(result["state"].params))
+
+
+def test_train_writes_config_metrics_and_learns(tmp_path):
+  res = loop.train(toy_config(12), str(tmp_path), ToyTask(), progress=False)
+  assert json.load(open(tmp_path / "config.json"))["train"]["steps"] == 12
+  rows = metrics.read_metrics(str(tmp_path))
+  losses = [r["train/loss"] for r in rows if "train/loss" in r]
+  assert losses[-1] < losses[0]
+  assert any("eval/toy/accuracy" in r for r in rows)
+  assert os.path.isdir(tmp_path / "tb")
+  assert int(res["state"].step) == 12
+
+
+def test_kill_and_resume_is_bit_exact(tmp_path):
+  straight = loop.train(toy_config(6), str(tmp_path / "a"), ToyTask(), progress=False)
+  # Pre-empted after 4 steps: the step-3 checkpoint (state + data iterator) is all that survives.
+  loop.train(toy_config(6), str(tmp_path / "b"), ToyTask(), progress=False, stop_after=4)
+  resumed = loop.train(toy_config(6), str(tmp_path / "b"), ToyTask(), progress=False)
+  jax.tree.map(np.testing.assert_array_equal, _params(straight), _params(resumed))
+  jax.tree.map(np.testing.assert_array_equal, _plain(straight["state"].model_state),
+               _plain(resumed["state"].model_state))
+  steps = [r["step"] for r in metrics.read_metrics(str(tmp_path / "b")) if "train/loss" in r]
+  assert steps[-1] == 6
+
+
+def test_vmapped_replicas_equal_separate_runs(tmp_path):
+  cfg = toy_config(4)
+  cfg.replicas.seeds = [0, 5]
+  cfg.replicas.lrs = [1e-2, 3e-3]
+  both = loop.train(cfg, str(tmp_path / "r"), ToyTask(), progress=False)
+  for i, (seed, lr) in enumerate([(0, 1e-2), (5, 3e-3)]):
+    one = toy_config(4)
+    one.replicas.seeds, one.replicas.lrs = [seed], [lr]
+    single = loop.train(one, str(tmp_path / f"s{i}"), ToyTask(), progress=False)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a[i], b, rtol=1e-5, atol=1e-6),
+                 _params(both), _params(single))
+
+
+SHARDED_SCRIPT = r"""
+import os, sys, json
+sys.path.insert(0, os.getcwd())
+import jax, numpy as np
+from broncho_jax.train import loop, distributed
+from tests.train.toy_task import ToyTask, toy_config
+n = int(sys.argv[1])
+cfg = toy_config(2); cfg.num_devices = n; cfg.input.batch_size = 16; cfg.opt.ema_decay = 0.0
+cfg.train.eval_every = 0
+res = loop.train(cfg, sys.argv[2], ToyTask(), progress=False)
+leaves = [np.asarray(x).tolist() for x in jax.tree.leaves(jax.device_get(res["state"].params))]
+json.dump(leaves, open(sys.argv[3], "w"))
+"""
+
+
+def test_sharded_train_step_equals_single_device(tmp_path):
+  """8 fake CPU devices vs 1: same params after two steps (gradients of the depthwise conv included)."""
+  script = tmp_path / "run.py"
+  script.write_text(SHARDED_SCRIPT)
+  env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+  outs = []
+  for n in (1, 8):
+    out = tmp_path / f"p{n}.json"
+    subprocess.run([sys.executable, str(script), str(n), str(tmp_path / f"w{n}"), str(out)], check=True,
+                   env=env, cwd=os.getcwd(), timeout=300)
+    outs.append(json.load(open(out)))
+  for a, b in zip(*outs):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)

@@ -1,0 +1,75 @@
+"""A tiny task for testing the shared training core: conv + depthwise conv + BatchNorm + dropout classifier."""
+from __future__ import annotations
+
+import grain
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from flax import nnx
+
+
+class ToyNet(nnx.Module):
+  def __init__(self, rngs: nnx.Rngs, channels: int = 4, classes: int = 3):
+    self.conv = nnx.Conv(2, channels, (3, 3), rngs=rngs)
+    # Depthwise conv: the layer whose weight gradients went wrong on a 2-D mesh (DEVELOPERS.md).
+    # No bias before BatchNorm: its true gradient is zero, and Adam would amplify float noise in it into
+    # full-size steps that differ between equally valid reduction orders (vmapped vs not).
+    self.dw = nnx.Conv(channels, channels, (3, 3), feature_group_count=channels, use_bias=False, rngs=rngs)
+    self.bn = nnx.BatchNorm(channels, momentum=0.9, rngs=rngs)
+    self.drop = nnx.Dropout(0.2, rngs=rngs)
+    self.head = nnx.Linear(channels, classes, rngs=rngs)
+
+  def __call__(self, x, train: bool):
+    h = jax.nn.relu(self.conv(x))
+    h = self.bn(self.dw(h), use_running_average=not train)
+    h = self.drop(jnp.mean(jax.nn.relu(h), axis=(1, 2)), deterministic=not train)
+    return self.head(h)
+
+
+def make_data(n: int = 96, seed: int = 0):
+  rng = np.random.default_rng(seed)
+  y = rng.integers(0, 3, n)
+  x = rng.normal(size=(n, 8, 8, 2)).astype(np.float32) + y[:, None, None, None].astype(np.float32)
+  return [{"x": x[i], "y": np.int32(y[i])} for i in range(n)]
+
+
+class ToyTask:
+  name = "toy"
+
+  def build_model(self, config, rngs):
+    return ToyNet(rngs, channels=config.model.channels)
+
+  def loss(self, model, batch, rng, train):
+    del rng  # dropout draws from the model's own RNG stream, which lives in the train state
+    logits = model(batch["x"], train)
+    loss = optax.softmax_cross_entropy_with_integer_labels(logits, batch["y"]).mean()
+    return loss, {"accuracy": jnp.mean(jnp.argmax(logits, -1) == batch["y"])}
+
+  def eval_outputs(self, model, batch):
+    return {"pred": jnp.argmax(model(batch["x"], False), -1)}
+
+  def train_iterator(self, config, local_batch, process_index, process_count):
+    ds = grain.MapDataset.source(make_data()).shuffle(seed=config.seed).repeat()
+    ds = ds[process_index::process_count].batch(local_batch, drop_remainder=True)
+    return iter(ds)
+
+  def evaluate(self, config, eval_fn):
+    data = make_data(48, seed=1)
+    batch = {k: np.stack([d[k] for d in data]) for k in data[0]}
+    pred = eval_fn(batch)["pred"]
+    return {"eval/toy/accuracy": float(np.mean(pred == batch["y"]))}
+
+
+def toy_config(steps: int = 6) -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+  c.model = ml_collections.ConfigDict({"channels": 4})
+  c.input = ml_collections.ConfigDict({"batch_size": 8})
+  c.opt = ml_collections.ConfigDict({"name": "adamw", "lr": 1e-2, "weight_decay": 1e-4, "warmup_steps": 2,
+                                     "schedule": "cosine", "clip_norm": 1.0, "ema_decay": 0.0})
+  c.train = ml_collections.ConfigDict({"steps": steps, "log_every": 2, "eval_every": 3, "ckpt_every": 3,
+                                       "keep": 2, "tensorboard": True, "async": True})
+  c.replicas = ml_collections.ConfigDict({"seeds": [], "lrs": []})
+  return c
