@@ -53,6 +53,19 @@ def _cmd_bench(args) -> int:
   return 0
 
 
+def _cmd_data(args) -> int:
+  if args.data_cmd == "list":
+    from data_pipeline import corpus
+    print(json.dumps({"scale": args.scale, "budgets": corpus.corpus_budgets(args.scale),
+                      "datasets": {n: s.description for n, s in corpus.DATASETS.items()}}))
+    return 0
+  from data_pipeline import build
+  result = build.build(args.dataset, args.scale, args.data_dir, seed=args.seed, source=args.source,
+                       progress=not args.no_progress, keep_shards=args.keep_shards)
+  print(json.dumps(result))
+  return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="broncho", description=__doc__)
   sub = p.add_subparsers(dest="cmd", required=True)
@@ -74,6 +87,20 @@ def build_parser() -> argparse.ArgumentParser:
   t.add_argument("--seed", type=int, default=0)
   t.add_argument("--out", required=True)
   sim.set_defaults(fn=_cmd_sim)
+
+  data = sub.add_parser("data", help="datasets: build the corpus at a scale, or a user's recorded episodes")
+  data_sub = data.add_subparsers(dest="data_cmd", required=True)
+  d = data_sub.add_parser("build", help="build one dataset (resumable; JSON on stdout)")
+  d.add_argument("--dataset", required=True, help="a name from `broncho data list`, or 'all'")
+  d.add_argument("--scale", type=float, default=0.05, help="fraction of the paper's instance counts")
+  d.add_argument("--data-dir", default="data", help="TFDS data directory (shards are cached under _shards/)")
+  d.add_argument("--seed", type=int, default=0)
+  d.add_argument("--source", default=None, help="directory of recorded episodes (dataset 'user')")
+  d.add_argument("--keep-shards", action="store_true", help="keep the generation shards after writing")
+  d.add_argument("--no-progress", action="store_true")
+  d_list = data_sub.add_parser("list", help="dataset names and their instance budgets at a scale")
+  d_list.add_argument("--scale", type=float, default=1.0)
+  data.set_defaults(fn=_cmd_data)
 
   bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
   bench.add_argument("what", choices=("render",))

@@ -50,7 +50,9 @@ class AugmentParams:
   scale: float = 0.03           # zoom 1 +- scale
   translate_px: float = 2.0     # at 85x64
   hflip_p: float = 0.5
-  vflip_p: float = 0.0          # off by default: gravity / the scope's up direction may carry information
+  # Off by default: bronchoscopy keeps anterior up (the trachea's membranous wall below), so an up-down mirror
+  # makes views the robot never sees, while a left-right mirror stays a plausible (mirrored) airway.
+  vflip_p: float = 0.0
   affine_goal: bool = False
 
   @classmethod
@@ -116,18 +118,25 @@ def _warp(frames: np.ndarray, m: np.ndarray) -> np.ndarray:
 
 
 def _photometric(frames: np.ndarray, rng: np.random.Generator, p: AugmentParams) -> np.ndarray:
-  """One draw of brightness/contrast/saturation/gamma, applied to every frame of the stack."""
+  """One draw of brightness/contrast/saturation/gamma, applied to every frame of the stack.
+
+  Saturation (blend with luma), contrast (about the frame's mean luma) and brightness are together one
+  3x4 colour matrix per frame, and gamma a 256-entry table: two OpenCV passes over uint8, ~3x faster than
+  the same arithmetic in float numpy.
+  """
   b = rng.uniform(-p.brightness, p.brightness)
   c = 1.0 + rng.uniform(-p.contrast, p.contrast)
   s = 1.0 + rng.uniform(-p.saturation, p.saturation)
   g = float(np.exp(rng.uniform(-p.gamma, p.gamma)))
-  x = frames.astype(np.float32) * (1.0 / 255.0)
-  luma = x @ _LUMA
-  x = luma[..., None] + s * (x - luma[..., None])
-  mean = luma.mean(axis=(-2, -1), keepdims=True)[..., None]  # per frame, so contrast keeps each frame's level
-  x = mean + c * (x - mean) + b
-  x = np.clip(x, 0.0, 1.0) ** g
-  return np.rint(x * 255.0).astype(np.uint8)
+  # x' = c * (luma + s * (x - luma) - mean) + mean + b, with luma = LUMA . x
+  mix = c * s * np.eye(3) + c * (1.0 - s) * np.outer(np.ones(3), _LUMA)
+  gamma_lut = np.rint(255.0 * (np.arange(256) / 255.0) ** g).astype(np.uint8)
+  out = np.empty_like(frames)
+  for i, frame in enumerate(frames):
+    mean = float(np.dot(cv2.mean(frame)[:3], _LUMA))  # per frame, so contrast keeps each frame's level
+    offset = np.full((3, 1), (1.0 - c) * mean + 255.0 * b)
+    out[i] = cv2.LUT(cv2.transform(frame, np.hstack([mix, offset]).astype(np.float32)), gamma_lut)
+  return out
 
 
 def augment_example(example: dict[str, Any], rng: np.random.Generator, p: AugmentParams) -> dict[str, Any]:

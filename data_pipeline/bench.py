@@ -12,14 +12,13 @@ Spawned workers re-import the main module: call this under an `if __name__ == "_
 """
 from __future__ import annotations
 
+import logging
 import tempfile
 import time
 from typing import Any, Iterator
 
 import cv2
 import numpy as np
-import tensorflow_datasets as tfds
-from etils import epath
 
 from broncho_jax.actions import NUM_ACTIONS
 from broncho_jax.sim.camera import MODEL_HEIGHT, MODEL_WIDTH
@@ -28,14 +27,6 @@ from data_pipeline import pipeline, tfds_io
 
 class BenchSteps(tfds_io.StepDatasetBuilder):
   """Synthetic airway-like episodes for the data pipeline benchmark."""
-
-  # TFDS locates a builder's code through `importlib_resources` when the builder lives in a package module;
-  # that backport is not installed (TFDS only requires it below Python 3.9), so the lookup raises
-  # ModuleNotFoundError. The code path only serves to find a checksums file, which we have none of.
-  @tfds.core.utils.classproperty
-  @classmethod
-  def code_path(cls) -> epath.Path:
-    return epath.Path(__file__)
 
 
 def _frame(rng: np.random.Generator, centre: np.ndarray, radius: float, clean: bool) -> np.ndarray:
@@ -79,14 +70,15 @@ def synthetic_episodes(num_episodes: int, length: int, seed: int = 0,
 
 def _examples_per_s(config, warmup: int, batches: int) -> float:
   it = iter(pipeline.make_pipeline(config))
-  for _ in range(warmup):
-    next(it)
-  t0 = time.perf_counter()
-  for _ in range(batches):
-    next(it)
-  rate = batches * config.batch_size / (time.perf_counter() - t0)
-  del it  # shuts spawned workers down before the next setting is timed
-  return rate
+  try:
+    for _ in range(warmup):
+      next(it)
+    t0 = time.perf_counter()
+    for _ in range(batches):
+      next(it)
+    return batches * config.batch_size / (time.perf_counter() - t0)
+  finally:
+    it.close()  # stops spawned workers (and frees their shared memory) before the next setting runs
 
 
 def run_data_benchmark(num_episodes: int = 24, episode_length: int = 40, batch_size: int = 32,
@@ -116,6 +108,7 @@ def run_data_benchmark(num_episodes: int = 24, episode_length: int = 40, batch_s
       cfg.workers = w
       rates[w] = _examples_per_s(cfg, warmup, batches)
   best = max(rates, key=rates.get)
+  logging.info("data pipeline examples/s by worker count: %s", {w: round(r, 1) for w, r in rates.items()})
   return {"pipeline_examples_per_s": float(rates[best]), "workers": int(best),
           "build_examples_per_s": float(num_episodes * episode_length / build_s)}
 

@@ -37,7 +37,8 @@ import numpy as np
 
 from broncho_jax.sim import airway_gen, appearance as appearance_lib, artifacts, env as env_lib, kinematics
 from broncho_jax.sim import oracle, planner, pose as pose_lib, render, rollouts
-from broncho_jax.sim.scene import scene_from_tree
+from broncho_jax.sim.scene import Scene, scene_from_tree
+from broncho_jax.sim.tree import AirwayTree
 from data_pipeline import schema
 
 SCENE_ROWS = 512
@@ -89,12 +90,22 @@ def _fold(key: jax.Array, name: str) -> jax.Array:
   return jax.random.fold_in(key, zlib.crc32(name.encode()) & 0x7FFFFFFF)
 
 
+def _split(key: jax.Array, num: int) -> np.ndarray:
+  """`num` keys as numpy key data (num, 2) uint32.
+
+  Per-frame keys are sliced and concatenated in numpy: each new array shape would compile a new eager JAX
+  op (a new split count costs a quarter of a second on CPU). Splitting to a fixed count per episode also
+  makes a frame's key depend only on its episode and step, not on where the budget cut the episode.
+  """
+  return np.asarray(jax.random.key_data(jax.random.split(key, num)))
+
+
 # ------------------------------------------------------------------------------------------ worlds
 @dataclasses.dataclass
 class World:
   """A tree with its padded scene and its plans (one per reachable target), plus cached goal views."""
-  tree: Any
-  scene: Any
+  tree: AirwayTree
+  scene: Scene
   plans: dict[str, planner.Plan]
   carina: np.ndarray
   views: dict = dataclasses.field(default_factory=dict)
@@ -102,6 +113,7 @@ class World:
 
 @functools.lru_cache(maxsize=8)
 def world(species: str, seed: int, env: env_lib.EnvConfig = env_lib.EnvConfig()) -> World:
+  """The tree of a species and seed with every target planned once per process (plans are cheap to reuse)."""
   if species == "human":
     tree = (airway_gen.heldout_phantom(seed) if seed == airway_gen.HELDOUT_PHANTOM_SEED
             else airway_gen.default_phantom(seed))
@@ -139,16 +151,21 @@ def _domain_artifacts(images, keys, strengths, flags):
 
 def render_uint8(w: World, positions, rotations, params, keys, *, style: str, chunk: int, breath=None,
                  scene_fx=None) -> np.ndarray:
-  """uint8 frames (N, H, W, 3) in fixed-size chunks; `scene_fx` = (flags, keys (N,), strengths (N, 3))."""
+  """uint8 frames (N, H, W, 3) rendered in fixed-size chunks.
+
+  `keys` (N, 2) uint32 key data (sensor noise); `breath` (N,) airway scale about the carina (None: at rest);
+  `scene_fx` = (flags, key data (N, 2), strengths (N, 3)) for the domain's scene artifacts.
+  """
   n = len(positions)
   breath = np.ones(n, np.float32) if breath is None else np.asarray(breath, np.float32)
   out = []
   for start in range(0, n, chunk):
     idx = np.arange(start, start + chunk) % n  # the last chunk wraps around; trimmed below
-    img, _ = render.render_frames(w.scene, positions[idx], rotations[idx], params, keys[idx], breath[idx],
-                                  w.carina, style=style)
+    img, _ = render.render_frames(w.scene, positions[idx], rotations[idx], params,
+                                  jax.random.wrap_key_data(keys[idx]), breath[idx], w.carina, style=style)
     if scene_fx is not None:
-      img = _domain_artifacts(img, scene_fx[1][idx], jnp.asarray(scene_fx[2][idx]), scene_fx[0])
+      img = _domain_artifacts(img, jax.random.wrap_key_data(scene_fx[1][idx]), jnp.asarray(scene_fx[2][idx]),
+                              scene_fx[0])
     out.append(np.asarray(render.to_uint8(img))[: min(chunk, n - start)])
   return np.concatenate(out)
 
@@ -157,7 +174,8 @@ def _goal_views(w: World, plan: planner.Plan, style: str, params, seed: int, chu
   """The views of every subgoal of a plan: virtual (CT-like, the paper's targets) or real-style (noise seeded)."""
   cache_key = (plan.target, style, None if style == "virtual" else seed)  # virtual views are noise-free
   if cache_key not in w.views:
-    keys = jax.random.split(_fold(jax.random.key(seed), f"goals/{plan.target}"), plan.num_subgoals)
+    keys = _split(_fold(jax.random.key(seed), f"goals/{plan.target}"), max(plan.num_subgoals, 128))
+    keys = keys[:plan.num_subgoals]
     w.views[cache_key] = render_uint8(w, plan.subgoal_positions, plan.subgoal_rotations, params, keys,
                                       style=style, chunk=chunk)
   return w.views[cache_key]
@@ -177,9 +195,11 @@ def _first_last(t: int) -> tuple[np.ndarray, np.ndarray]:
 class _Perception:
   """Per-episode draws of what the camera sees beyond geometry: respiration and scene artifacts."""
 
-  def __init__(self, domain: str, w: World, cfg: GenConfig, rng: np.random.Generator):
-    self.domain, self.w, self.cfg, self.rng = domain, w, cfg, rng
+  def __init__(self, domain: str, cfg: GenConfig, rng: np.random.Generator):
+    self.domain, self.cfg, self.rng = domain, cfg, rng
     self.spec = _ARTIFACTS[domain]
+    # All three stay compiled in for a domain that has any: an absent artifact is strength 0 in that episode,
+    # so episodes with and without mucus share one compiled function.
     self.flags = None if self.spec is None else (True, True, True)
 
   def breath(self, t: int) -> np.ndarray:
@@ -196,9 +216,9 @@ class _Perception:
         s[:, i] = self.rng.uniform(lo, hi)
     return s
 
-  def keys(self, ep_key: jax.Array, t: int) -> jax.Array:
+  def keys(self, ep_key: jax.Array, t: int) -> np.ndarray:
     hold = self.cfg.artifact_hold_steps
-    return jax.random.split(_fold(ep_key, "artifacts"), -(-t // hold))[np.arange(t) // hold]
+    return _split(_fold(ep_key, "artifacts"), self.cfg.max_steps)[np.arange(t) // hold]
 
 
 # ------------------------------------------------------------------------------------------ expert flights
@@ -214,7 +234,7 @@ def _fly_batch(w: World, rng: np.random.Generator, key: jax.Array, cfg: GenConfi
     epsilon = 0.0 if rng.random() < cfg.clean_batch_share else float(rng.uniform(*cfg.epsilon))
   paths, sub_s, counts, states = env_lib.stack_plans(plans, offsets, tilts)
   j_pad = max(cfg.max_subgoals, -(-sub_s.shape[1] // 32) * 32)
-  sub_s = jnp.pad(sub_s, ((0, 0), (0, j_pad - sub_s.shape[1])), mode="edge")
+  sub_s = np.pad(np.asarray(sub_s), ((0, 0), (0, j_pad - sub_s.shape[1])), mode="edge")  # numpy: no op compile
   rec, _, done = rollouts.rollout_expert(w.scene, paths, sub_s, counts, states, jax.random.split(key, b),
                                          epsilon, steps=cfg.max_steps, spec=cfg.env.scope, ocfg=cfg.env.oracle)
   rec, done = jax.device_get(rec), np.asarray(done)
@@ -232,7 +252,7 @@ def _flown_episodes(domain: str, w: World, budget: int, seed: int, cfg: GenConfi
   rng, base = np.random.default_rng(seed), jax.random.key(seed)
   app = appearance_lib.appearance_for_domain(domain, w.tree.seed)
   goal_params = appearance_lib.virtual_appearance() if goal_style == "virtual" else app
-  perception = _Perception(domain, w, cfg, rng)
+  perception = _Perception(domain, cfg, rng)
   remaining, batch = budget, 0
   while remaining > 0:
     if batch > 50:
@@ -251,11 +271,11 @@ def _flown_episodes(domain: str, w: World, budget: int, seed: int, cfg: GenConfi
       continue
     pos = np.concatenate([f["position"][:t] for f, t, *_ in chosen])
     rot = np.concatenate([f["rotation"][:t] for f, t, *_ in chosen])
-    keys = jnp.concatenate([jax.random.split(k, len(f["action"]))[:t] for f, t, k, *_ in chosen])
+    keys = np.concatenate([_split(k, cfg.max_steps)[:t] for f, t, k, *_ in chosen])
     breath = np.concatenate([c[3] for c in chosen])
     fx = None
     if perception.flags is not None:
-      fx = (perception.flags, jnp.concatenate([perception.keys(c[2], c[1]) for c in chosen]),
+      fx = (perception.flags, np.concatenate([perception.keys(c[2], c[1]) for c in chosen]),
             np.concatenate([c[4] for c in chosen]))
     frames = render_uint8(w, pos, rot, app, keys, style="real", chunk=cfg.render_chunk, breath=breath,
                           scene_fx=fx)
@@ -291,14 +311,15 @@ def demonstrations(domain: str, budget: int, *, seed: int, tree_seed: int | None
   tree_seed = training_tree_seed(domain, 0) if tree_seed is None else tree_seed
   if tree_seed in EVAL_TREE_SEEDS.get(domain, ()):
     raise ValueError(f"tree seed {tree_seed} is reserved for {domain} evaluation")
-  yield from _flown_episodes(domain, world(_species(domain), tree_seed, cfg.env), budget, seed, cfg,
-                             source="expert_demo")
+  # Checked now, not at the first next(): the generator below starts lazily.
+  return _flown_episodes(domain, world(_species(domain), tree_seed, cfg.env), budget, seed, cfg,
+                         source="expert_demo")
 
 
 def realgoal_demonstrations(budget: int, *, seed: int, cfg: GenConfig = GenConfig()) -> Iterator[dict[str, Any]]:
   """Phantom demonstrations whose goal is a real-style frame of the subgoal pose (the paper's real-goal set)."""
   w = world("human", airway_gen.DEFAULT_PHANTOM_SEED, cfg.env)
-  yield from _flown_episodes("phantom", w, budget, seed, cfg, source="realgoal", goal_style="real")
+  return _flown_episodes("phantom", w, budget, seed, cfg, source="realgoal", goal_style="real")
 
 
 def benchmark_pairs(benchmark: str, budget: int, *, seed: int, tree_seed: int | None = None,
@@ -308,8 +329,8 @@ def benchmark_pairs(benchmark: str, budget: int, *, seed: int, tree_seed: int | 
   tree_seed = eval_tree_seed(benchmark, 0) if tree_seed is None else tree_seed
   if tree_seed not in EVAL_TREE_SEEDS[domain]:
     raise ValueError(f"{benchmark}: tree seed {tree_seed} is not one of the evaluation trees {EVAL_TREE_SEEDS[domain]}")
-  yield from _flown_episodes(domain, world(_species(domain), tree_seed, cfg.env), budget, seed, cfg,
-                             source="benchmark", epsilon=cfg.benchmark_epsilon, check_sets=True)
+  return _flown_episodes(domain, world(_species(domain), tree_seed, cfg.env), budget, seed, cfg,
+                         source="benchmark", epsilon=cfg.benchmark_epsilon, check_sets=True)
 
 
 # ------------------------------------------------------------------------------------------ exploration
@@ -354,7 +375,7 @@ def exploration_triplets(budget: int, *, seed: int, cfg: GenConfig = GenConfig()
                           for i, t, _ in chosen])
     rot = np.concatenate([np.concatenate([rec["rotation"][i][:t], rec["next_rotation"][i][t - 1:t]])
                           for i, t, _ in chosen])
-    frame_keys = jnp.concatenate([jax.random.split(k, steps + 1)[:t + 1] for _, t, k in chosen])
+    frame_keys = np.concatenate([_split(k, steps + 1)[:t + 1] for _, t, k in chosen])
     frames = render_uint8(w, pos, rot, app, frame_keys, style="real", chunk=cfg.render_chunk)
     start = 0
     for i, t, _ in chosen:

@@ -38,17 +38,16 @@ from ml_collections import config_dict
 from data_pipeline import augment
 from data_pipeline.sources import StepSource, WindowSource
 
-COMPONENTS = ("phantom_manual", "phantom_synthetic", "real_goal", "exvivo", "invivo")  # the paper's data kinds
-
 
 def default_config() -> ml_collections.ConfigDict:
   """The input section of a training config (`config.input`), with the defaults trainers start from."""
   c = ml_collections.ConfigDict()
   c.kind = "policy"              # "policy": (history, goal) -> action; "world_model": context/future windows
-  # Mixture components: {name, path (a built step dataset directory), weight}. Ablations are weight changes;
-  # weight 0 drops a component. As a flag: --config.input.mixture='[{"name": ..., "path": ..., "weight": 1}]'.
+  # Mixture components: {name, path (a built step dataset directory), weight}; the paper's kinds are
+  # phantom_manual, phantom_synthetic, real_goal, exvivo, invivo. Ablations are weight changes; weight 0 drops
+  # a component. As a flag: --config.input.mixture='[{"name": ..., "path": ..., "weight": 1}]'.
   c.mixture = [{"name": "phantom_manual", "path": "", "weight": 1.0}]
-  c.batch_size = 32              # global batch / process count is the per-host batch: set per host
+  c.batch_size = 32              # rows per batch on each host (global batch = batch_size * process count)
   c.history = 1                  # P: past frames per policy example (P+1 frames, oldest first)
   c.context = 1                  # world model: h (h+1 context frames)
   c.horizon = 5                  # world model: K future frames and K executed actions
@@ -190,6 +189,8 @@ def make_pipeline(config, *, train: bool = True, split: str | None = None) -> gr
   `split` defaults to "train" for training and "val" for evaluation.
   """
   split = split or ("train" if train else "val")
+  if config.seed < 0:
+    raise ValueError(f"seed must be >= 0 (it seeds numpy generators), got {config.seed}")
   entries = mixture_entries(config)
   shard_index, shard_count = host_shard(config)
   sources = [make_source(config, e["path"], split) for e in entries]

@@ -8,11 +8,13 @@ Splits are sequence-level: every step of a trajectory (the episode table's `traj
 e.g. the expert flight and its perturbed re-flights to one target) lands on the same side, decided by a
 stable hash. A per-step split would leak near-duplicate frames from train into validation.
 
-Images are read as raw PNG bytes (`SkipDecoding`) and decoded here with OpenCV: an example needs the goal
-of one step only, and a corrupt PNG then surfaces as our own error naming the dataset and record.
+Records are read as raw tf.Example bytes and only the fields an example needs are parsed; PNGs are decoded
+here with OpenCV (an example needs the goal of one step only), so a corrupt record surfaces as our own error
+naming the dataset and the record index.
 """
 from __future__ import annotations
 
+import abc
 import dataclasses
 import hashlib
 from typing import Any, Sequence
@@ -20,6 +22,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from broncho_jax.actions import NUM_ACTIONS
 from broncho_jax.sim.appearance import DOMAINS
 from data_pipeline import tfds_io
 
@@ -57,23 +60,29 @@ def decode_png(data: bytes) -> np.ndarray:
   return image[..., ::-1]  # OpenCV decodes to BGR
 
 
+# tf.Example keys of the step schema this reader parses (TFDS flattens nested features with "/").
+_INT_KEYS = ("action", "executed_action", "generation", "episode_id", "step_index")
+_IMAGE_KEYS = ("observation/image", "observation/goal")
+
+
 class _StepReader:
-  """Raw step records of one dataset. Pickles as its path so spawned grain workers reopen the files."""
+  """Raw step records of one dataset, parsed lazily. Pickles as its path so spawned workers reopen files.
+
+  TFDS's own numpy decoding of a record costs ~0.4 ms in Python (it builds every field, pose and text
+  included); an example needs a few fields of P+1 records, so we take the raw tf.Example bytes
+  (`DeserializeMethod.RAW_BYTES`, a supported TFDS mode) and read just those fields from the proto (~15 us).
+  """
 
   def __init__(self, path: str):
     self.path = path
     self._records, self.table = self._open()
+    if len(self._records):
+      self.fields(0)  # fail at construction, not mid-training, if the layout is not the step schema
 
   def _open(self):
     import tensorflow_datasets as tfds  # lazily: only dataset readers need tfds
     source, table = tfds_io.open_step_dataset(self.path)
-    skip = tfds.decode.SkipDecoding()
-    # Re-created with decoders so TFDS hands back PNG bytes; decoding is ours (one goal per example).
-    source = dataclasses.replace(source, decoders={"observation": {"image": skip, "goal": skip}})
-    return source, table
-
-  def __len__(self) -> int:
-    return len(self._records)
+    return dataclasses.replace(source, deserialize_method=tfds.decode.DeserializeMethod.RAW_BYTES), table
 
   def __getstate__(self):
     return {"path": self.path, "table": self.table}
@@ -82,29 +91,48 @@ class _StepReader:
     self.path, self.table = state["path"], state["table"]
     self._records = None
 
-  def record(self, index: int, episode: dict) -> dict[str, Any]:
-    """Record `index` of `episode` (a table row), checked against the episode-order layout."""
+  def fields(self, index: int):
+    """The tf.Example feature map of record `index`."""
+    from tensorflow_datasets.proto import tf_example_pb2
     if self._records is None:
       self._records, _ = self._open()
     try:
-      rec = self._records[int(index)]
+      feature_map = tf_example_pb2.Example.FromString(self._records[int(index)]).features.feature
     except Exception as e:  # array_record / proto errors carry no dataset name: add it
       raise CorruptRecordError(f"{self.path}: record {index}: unreadable ({type(e).__name__}: {e})") from e
+    missing = [k for k in _INT_KEYS + _IMAGE_KEYS + ("acceptable",) if k not in feature_map]
+    if missing:
+      raise CorruptRecordError(f"{self.path}: record {index}: not a step-schema record (missing {missing})")
+    return feature_map
+
+  def record(self, index: int, episode: dict) -> dict[str, Any]:
+    """The fields an example needs from record `index` of `episode` (a table row), checked against the
+    episode-order layout; images stay PNG bytes until `image()`."""
+    fm = self.fields(index)
+    try:
+      rec = {k: int(fm[k].int64_list.value[0]) for k in _INT_KEYS}
+      rec.update({k: fm[k].bytes_list.value[0] for k in _IMAGE_KEYS})
+    except IndexError as e:  # a field present but empty, or of another kind
+      raise CorruptRecordError(f"{self.path}: record {index}: malformed scalar or image field") from e
+    rec["acceptable"] = np.asarray(fm["acceptable"].int64_list.value, np.int64).astype(np.bool_)
+    if rec["acceptable"].shape != (NUM_ACTIONS,):
+      raise CorruptRecordError(f"{self.path}: record {index}: acceptable has {rec['acceptable'].size} entries, "
+                               f"expected {NUM_ACTIONS}")
     step = int(index) - int(episode["start"])
-    if int(rec["episode_id"]) != int(episode["episode_id"]) or int(rec["step_index"]) != step:
+    if rec["episode_id"] != int(episode["episode_id"]) or rec["step_index"] != step:
       raise CorruptRecordError(
           f"{self.path}: record {index}: holds episode {rec['episode_id']} step {rec['step_index']}, but the "
           f"episode table puts episode {episode['episode_id']} step {step} there (records out of episode order)")
     return rec
 
-  def image(self, rec: dict, field: str, index: int) -> np.ndarray:
+  def image(self, rec: dict, key: str, index: int) -> np.ndarray:
     try:
-      return decode_png(rec["observation"][field])
+      return decode_png(rec[key])
     except ValueError as e:
-      raise CorruptRecordError(f"{self.path}: record {index}: field observation/{field}: {e}") from e
+      raise CorruptRecordError(f"{self.path}: record {index}: field {key}: {e}") from e
 
 
-class _EpisodeIndexed:
+class _EpisodeIndexed(abc.ABC):
   """Shared base: the episodes of one split and a flat list of example anchors (record indices)."""
 
   def __init__(self, path: str, split: str, val_fraction: float, split_salt: str):
@@ -119,9 +147,9 @@ class _EpisodeIndexed:
     self._anchors = np.concatenate(anchors).astype(np.int64) if anchors else np.zeros(0, np.int64)
     self._owner = np.concatenate(owners).astype(np.int64) if owners else np.zeros(0, np.int64)
 
+  @abc.abstractmethod
   def _anchor_range(self, length: int) -> tuple[int, int]:
     """(first step, number of examples) an episode of `length` steps contributes."""
-    raise NotImplementedError
 
   def __len__(self) -> int:
     return len(self._anchors)
@@ -164,13 +192,13 @@ class StepSource(_EpisodeIndexed):
     start = int(episode["start"])
     rec = self._reader.record(index, episode)
     # Oldest first, clamped at the episode start (repeats its first frame); each record decoded once.
-    decoded = {index: self._reader.image(rec, "image", index)}
+    decoded = {index: self._reader.image(rec, "observation/image", index)}
     for j in range(max(index - self.history, start), index):
-      decoded[j] = self._reader.image(self._reader.record(j, episode), "image", j)
+      decoded[j] = self._reader.image(self._reader.record(j, episode), "observation/image", j)
     history = [decoded[max(index - back, start)] for back in range(self.history, -1, -1)]
     return {
         "obs": np.stack(history),
-        "goal": self._reader.image(rec, "goal", index),
+        "goal": self._reader.image(rec, "observation/goal", index),
         "action": np.int32(rec["action"]),
         "acceptable": np.asarray(rec["acceptable"], np.bool_),
         "episode_id": np.int32(rec["episode_id"]),
@@ -202,7 +230,7 @@ class WindowSource(_EpisodeIndexed):
     index, episode = self._locate(int(i))
     span = range(index - self.context, index + self.horizon + 1)
     recs = [self._reader.record(j, episode) for j in span]
-    frames = [self._reader.image(r, "image", j) for r, j in zip(recs, span)]
+    frames = [self._reader.image(r, "observation/image", j) for r, j in zip(recs, span)]
     h = self.context + 1
     return {
         "context": np.stack(frames[:h]),

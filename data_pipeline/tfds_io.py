@@ -54,6 +54,10 @@ class StepBuilderConfig(tfds.core.BuilderConfig):
 class StepDatasetBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True):
   """A flat step dataset; subclass with a `name` (and `VERSION`) per dataset family."""
 
+  # TFDS looks for a download-checksums file beside the builder's module via importlib resources, which fails
+  # for builders outside the TFDS tree under some setuptools/namespace-package set-ups. These builders download
+  # nothing, so there is no checksums file to find: no code path, as for a builder defined in a script.
+  code_path = None
   VERSION = tfds.core.Version(schema.SCHEMA_VERSION)
   RELEASE_NOTES = {schema.SCHEMA_VERSION: "Step schema 1: flat RLDS fields, episode order, episode table."}
 

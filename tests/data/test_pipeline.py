@@ -7,7 +7,9 @@ world-model window that took the wrong action field would be caught.
 """
 import re
 
+import grain
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from broncho_jax.actions import Action, NUM_ACTIONS
@@ -127,8 +129,6 @@ def test_mixture_weights_are_honoured(data):
 
 
 def test_resume_is_bit_exact_mid_epoch_through_orbax(data, tmp_path):
-  import orbax.checkpoint as ocp
-  import grain
   c = _config([(data["main"], 0.7), (data["exvivo"], 0.3)], batch_size=6)
   it = iter(pipeline.make_pipeline(c))
   before = _take(it, 7)  # mid-epoch for both components
@@ -142,10 +142,7 @@ def test_resume_is_bit_exact_mid_epoch_through_orbax(data, tmp_path):
     assert sum(int((b["source_id"] == 1).sum()) for b in before) < exvivo_len < exvivo_seen
     fresh = iter(pipeline.make_pipeline(c))
     mngr.restore(7, args=ocp.args.Composite(dataset=grain.checkpoint.CheckpointRestore(fresh)))
-  for a, b in zip(expected, _take(fresh, 12)):
-    assert a.keys() == b.keys()
-    for k in a:
-      np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+  _assert_same(expected, _take(fresh, 12))
   # The plain get_state/set_state route a custom trainer would use.
   again = iter(pipeline.make_pipeline(c))
   again.set_state(it.get_state())
@@ -157,9 +154,7 @@ def test_augmentation_is_deterministic_by_seed(data):
     c = _config([(data["main"], 1.0)], seed=seed)
     return _take(iter(pipeline.make_pipeline(c)), 2)
   a, b, other = first_batches(3), first_batches(3), first_batches(4)
-  for x, y in zip(a, b):
-    for k in x:
-      np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+  _assert_same(a, b)
   assert not np.array_equal(a[0]["obs"], other[0]["obs"])
 
 
@@ -189,6 +184,26 @@ def augment_bits(*actions):
   bits = np.zeros(NUM_ACTIONS, bool)
   bits[list(actions)] = True
   return bits
+
+
+def test_pipeline_flip_mirrors_frames_and_relabels(data):
+  c = _config([(data["main"], 1.0)], batch_size=16)
+  c.augment.update(brightness=0.0, contrast=0.0, saturation=0.0, gamma=0.0, rotate_deg=0.0, scale=0.0,
+                   translate_px=0.0, hflip_p=1.0)
+  batch = next(iter(pipeline.make_pipeline(c)))
+  ramp = (np.arange(W) * 3)[::-1]
+  assert (batch["obs"][..., 0] == ramp).all() and (batch["goal"][..., 0] == ramp).all()
+  # Every stored acceptable set contains LEFT; mirrored, every one contains RIGHT and LEFT only where the
+  # stored set had RIGHT (the expert action).
+  assert batch["acceptable"][:, Action.RIGHT].all()
+  np.testing.assert_array_equal(batch["acceptable"][:, Action.LEFT], batch["action"] == Action.LEFT)
+
+
+def test_world_model_pipeline_batches(data):
+  c = _config([(data["main"], 1.0)], kind="world_model", context=1, horizon=4, batch_size=4)
+  batch = next(iter(pipeline.make_pipeline(c)))
+  assert batch["context"].shape == (4, 2, H, W, 3) and batch["future"].shape == (4, 4, H, W, 3)
+  assert batch["actions"].shape == (4, 4) and batch["actions"].dtype == np.int32
 
 
 def test_jitter_is_identical_across_history_frames_and_spares_the_goal():
@@ -244,3 +259,29 @@ def test_corrupt_record_names_the_dataset_and_index(tmp_path, monkeypatch):
   src[1]
   with pytest.raises(sources.CorruptRecordError, match=re.escape(path) + r".*record 3.*observation/image"):
     src[4]  # its history frame is the broken record
+
+
+def _assert_same(batches_a, batches_b):
+  assert len(batches_a) == len(batches_b)
+  for a, b in zip(batches_a, batches_b):
+    assert a.keys() == b.keys()
+    for k in a:
+      np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.mark.slow
+def test_worker_processes_give_the_same_batches_and_resume(data):
+  """Spawned workers (several seconds to start) change the state layout, never the batches."""
+  c = _config([(data["main"], 0.7), (data["exvivo"], 0.3)], batch_size=4)
+  single = _take(iter(pipeline.make_pipeline(c)), 8)
+  c.workers = 2
+  it, resumed = iter(pipeline.make_pipeline(c)), iter(pipeline.make_pipeline(c))
+  try:
+    got = _take(it, 4)
+    state = it.get_state()
+    _assert_same(single, got + _take(it, 4))
+    resumed.set_state(state)
+    _assert_same(single[4:], _take(resumed, 4))
+  finally:
+    it.close()
+    resumed.close()
