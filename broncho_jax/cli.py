@@ -66,6 +66,15 @@ def _cmd_data(args) -> int:
   return 0
 
 
+def _cmd_train(args) -> int:
+  from broncho_jax import configs
+  from broncho_jax.train import loop, tasks
+  config = configs.apply_overrides(configs.load_config(args.config), args.overrides)
+  result = loop.train(config, args.workdir, tasks.get_task(config.task), progress=not args.no_progress)
+  print(json.dumps({"step": result["step"], "workdir": args.workdir, **result["metrics"]}))
+  return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="broncho", description=__doc__)
   sub = p.add_subparsers(dest="cmd", required=True)
@@ -102,6 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
   d_list.add_argument("--scale", type=float, default=1.0)
   data.set_defaults(fn=_cmd_data)
 
+  train = sub.add_parser("train", help="train a model family; extra --config.a.b=value flags override the config")
+  train.add_argument("--config", required=True, help="experiments/FILE.py[:arg], a file with get_config(arg)")
+  train.add_argument("--workdir", required=True, help="run directory: config.json, metrics.jsonl, checkpoints "
+                                                      "(resumes automatically if it holds one)")
+  train.add_argument("--no-progress", action="store_true")
+  train.set_defaults(fn=_cmd_train)
+
   bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
   bench.add_argument("what", choices=("render",))
   bench.add_argument("--batch", type=int, default=64)
@@ -110,7 +126,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-  args = build_parser().parse_args(argv)
+  parser = build_parser()
+  args, unknown = parser.parse_known_args(argv)
+  # `--config.x.y=v` overrides belong to `train` only; anything else unknown is an error as usual.
+  args.overrides = [u for u in unknown if u.startswith("--config.")]
+  rest = [u for u in unknown if not u.startswith("--config.")]
+  if rest or (args.overrides and args.cmd != "train"):
+    parser.error(f"unrecognized arguments: {' '.join(rest or args.overrides)}")
   return args.fn(args)
 
 

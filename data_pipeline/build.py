@@ -130,6 +130,14 @@ def _dataset_dir(builder_cls, config_name: str, data_dir: str) -> str:
   return os.path.join(data_dir, builder_cls.name, config_name, str(builder_cls.VERSION))
 
 
+def dataset_path(dataset: str, scale: float, data_dir: str, seed: int = 0) -> str:
+  """Where `build(dataset, scale, data_dir, seed=seed)` writes (or wrote) a generated dataset."""
+  spec = corpus.spec(dataset)
+  if spec.family == "user":
+    raise ValueError("user datasets are named after their source directory; use build_user's returned path")
+  return _dataset_dir(builders.BUILDERS[spec.family], corpus.config_name(dataset, scale, seed), data_dir)
+
+
 def _result(dataset: str, path: str, t0: float, reused: bool) -> dict[str, Any]:
   with open(os.path.join(path, "metadata.json")) as f:
     table = json.load(f)["episodes"]

@@ -1,0 +1,98 @@
+"""The short-term reactive agent (and the GNM baseline) as tasks of the shared trainer.
+
+Imitation with cross-entropy on the expert's action (the paper's L_CE). Evaluation is the offline
+protocol: a prediction is correct if it is in the acceptable set; precision/recall/F1 per benchmark and
+domain (`broncho_jax.eval.offline`). Inputs come from the grain pipeline of `data_pipeline.pipeline`.
+"""
+from __future__ import annotations
+
+import copy
+import logging
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from broncho_jax.eval import offline
+
+
+class ReactiveTask:
+  name = "reactive"
+
+  def build_model(self, config, rngs: nnx.Rngs) -> nnx.Module:
+    from broncho_jax.models import reactive
+    return reactive.ReactiveAgent(reactive.ReactiveConfig.from_dict(config.model.to_dict()), rngs=rngs)
+
+  def logits(self, model, batch):
+    return model(batch["obs"], batch["goal"])
+
+  def loss(self, model, batch, rng, train: bool):
+    del rng  # dropout draws from the model's own RNG streams, carried in the train state
+    model.train() if train else model.eval()
+    logits = self.logits(model, batch)
+    labels = batch["action"]
+    loss = optax.softmax_cross_entropy_with_integer_labels(logits, labels).mean()
+    pred = jnp.argmax(logits, -1)
+    in_set = jnp.take_along_axis(batch["acceptable"], pred[:, None], axis=1)[:, 0]
+    return loss, {"accuracy": jnp.mean(pred == labels), "acceptable_accuracy": jnp.mean(in_set)}
+
+  def eval_outputs(self, model, batch) -> dict:
+    model.eval()
+    logits = self.logits(model, batch)
+    return {"pred": jnp.argmax(logits, -1), "top5": jax.lax.top_k(logits, 5)[1]}
+
+  def train_iterator(self, config, local_batch: int, process_index: int, process_count: int):
+    from data_pipeline import pipeline
+    cfg = _input_config(config, local_batch, process_index, process_count)
+    return iter(pipeline.make_pipeline(cfg, train=True))
+
+  def evaluate(self, config, eval_fn) -> dict:
+    """eval/<name>/{accuracy, precision_*, recall_*, f1_*} for each entry of config.evals."""
+    from data_pipeline import pipeline
+    out = {}
+    for name, ev in config.get("evals", {}).items():
+      cfg = _input_config(config, int(ev.get("batch_size", config.input.batch_size)), jax.process_index(),
+                          jax.process_count())
+      cfg.mixture = list(ev.mixture)
+      split = ev.get("split", "val")
+      cfg.val_fraction = float(ev.get("val_fraction", cfg.val_fraction))
+      preds, accs, doms = [], [], []
+      try:
+        batches = pipeline.make_pipeline(cfg, train=False, split=split)
+      except ValueError as e:  # e.g. a small corpus whose trajectories all fell on the train side
+        logging.warning("skipping eval %s: %s", name, e)
+        continue
+      for i, batch in enumerate(batches):
+        if ev.get("max_batches") and i >= int(ev.max_batches):
+          break
+        valid = batch.pop("valid")
+        res = eval_fn({k: batch[k] for k in ("obs", "goal")})
+        preds.append(np.asarray(res["pred"])[valid])
+        accs.append(batch["acceptable"][valid])
+        doms.append(batch["domain_id"][valid])
+      if not preds:
+        continue
+      pred, acc = np.concatenate(preds), np.concatenate(accs)
+      res = offline.multilabel_prf(pred, acc)
+      res["chance_accuracy"] = offline.chance_accuracy(acc)
+      out.update({f"eval/{name}/{k}": v for k, v in res.items()})
+    return out
+
+
+class GNMTask(ReactiveTask):
+  """GNM baseline: MobileNetV2-style encoders on stacked frames, same data and loss."""
+  name = "gnm"
+
+  def build_model(self, config, rngs: nnx.Rngs) -> nnx.Module:
+    from broncho_jax.models import gnm
+    return gnm.GNM(gnm.GNMConfig.from_dict(config.model.to_dict()), rngs=rngs)
+
+
+def _input_config(config, local_batch: int, process_index: int, process_count: int):
+  cfg = copy.deepcopy(config.input)
+  cfg.batch_size = int(local_batch)
+  cfg.shard_index, cfg.shard_count = int(process_index), int(process_count)
+  cfg.seed = int(config.seed)
+  return cfg

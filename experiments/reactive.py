@@ -1,0 +1,87 @@
+"""The short-term reactive agent (ViNT-style EfficientNet-B0 + transformer, 7-way cross-entropy).
+
+  broncho data build --dataset demos_phantom --scale 0.5 --data-dir data
+  broncho data build --dataset benchmark_phantom_heldout --scale 0.5 --data-dir data
+  broncho train --config experiments/reactive.py:small --workdir runs/reactive_small
+
+Variants (the argument before any comma): `paper` (ViNT-sized, the paper's recipe, accelerator scale),
+`small` (CPU demos), `tiny` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask
+(e.g. `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`). Everything else is overridden
+with `--config.section.key=value` (lists as JSON).
+"""
+from __future__ import annotations
+
+import ml_collections
+
+from broncho_jax.models import reactive as reactive_model
+from data_pipeline import pipeline
+from data_pipeline.build import dataset_path
+
+
+def parse_arg(arg: str | None) -> dict[str, str]:
+  parts = (arg or "small").split(",")
+  out = {"variant": parts[0], "data_dir": "data", "scale": "0.5", "fusion": "", "mask": ""}
+  for p in parts[1:]:
+    k, _, v = p.partition("=")
+    if k not in out:
+      raise ValueError(f"unknown config argument {k!r}; known: {sorted(out)}")
+    out[k] = v
+  return out
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+  a = parse_arg(arg)
+  variant, data_dir, scale = a["variant"], a["data_dir"], float(a["scale"])
+  c = ml_collections.ConfigDict()
+  c.task = "reactive"
+  c.seed = 0
+
+  # Model: every ReactiveConfig field, so `--config.model.fusion=late` etc. work.
+  overrides = {k: a[k] for k in ("fusion", "mask") if a[k]}
+  c.model = ml_collections.ConfigDict(reactive_model.reactive_config(variant, **overrides).to_dict())
+
+  # Input: the phantom manual demonstrations; ablations change the mixture (see ablation_data_scaling.py).
+  c.input = pipeline.default_config()
+  c.input.history = c.model.context_size
+  c.input.mixture = [{"name": "phantom_manual", "path": dataset_path("demos_phantom", scale, data_dir),
+                      "weight": 1.0}]
+
+  # Optimiser: ViNT's recipe for `paper` (AdamW 5e-4, torch wd 0.01, batch 256, 4-epoch warmup, cosine
+  # stepped per epoch, no clipping); the CPU variants keep AdamW/cosine with a per-step schedule.
+  c.opt = ml_collections.ConfigDict({
+      "name": "adamw", "lr": 5e-4, "weight_decay": 0.01, "b1": 0.9, "b2": 0.999, "eps": 1e-8,
+      "schedule": "cosine", "warmup_steps": 100, "final_lr_frac": 0.0, "clip_norm": 0.0, "ema_decay": 0.0,
+      "steps_per_decay_unit": 1})
+  c.train = ml_collections.ConfigDict({"steps": 2000, "log_every": 50, "eval_every": 500, "ckpt_every": 500,
+                                       "keep": 3, "tensorboard": True, "async": True})
+  c.replicas = ml_collections.ConfigDict({"seeds": [], "lrs": []})
+  # Offline benchmark on the held-out phantom (seed 1000), all of it; plus the training data's val split.
+  c.evals = ml_collections.ConfigDict({
+      "phantom_heldout": {"mixture": [{"name": "benchmark", "path": dataset_path(
+          "benchmark_phantom_heldout", scale, data_dir), "weight": 1.0}], "split": "all", "batch_size": 64},
+      "val": {"mixture": list(c.input.mixture), "split": "val", "batch_size": 64},
+  })
+
+  if variant == "paper":
+    c.input.batch_size = 256
+    c.train.steps = 100 * 50             # ~100 epochs of a 12k-instance corpus at batch 256
+    c.opt.warmup_steps = 4 * 50          # 4 epochs
+    c.opt.steps_per_decay_unit = 50      # stepped per epoch, as ViNT
+  elif variant == "small":
+    c.input.batch_size = 32
+    c.opt.lr = 1e-3
+    c.opt.weight_decay = 1e-4
+  elif variant == "tiny":
+    c.input.batch_size = 4
+    c.train.steps = 4
+    c.train.log_every, c.train.eval_every, c.train.ckpt_every = 2, 4, 2
+    c.opt.warmup_steps = 1
+    c.input.workers = 0
+  else:
+    raise ValueError(f"unknown variant {variant!r}; use paper, small or tiny")
+  return c
+
+
+def sweep() -> list[dict]:
+  """Ablations of the reactive agent itself: fusion x attention mask."""
+  return [{"model.fusion": f, "model.mask": m} for f in ("early", "late") for m in ("full", "causal")]

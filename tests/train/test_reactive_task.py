@@ -1,0 +1,54 @@
+"""The reactive agent trained end to end through `broncho train`'s code path on tiny simulator datasets."""
+import json
+
+import jax
+import numpy as np
+import optax
+import pytest
+
+from broncho_jax import configs
+from broncho_jax.train import loop, metrics, state as state_lib, tasks
+from data_pipeline import build
+
+SCALE = 0.004
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+  d = str(tmp_path_factory.mktemp("data"))
+  for name in ("demos_phantom", "benchmark_phantom_heldout"):
+    build.build(name, SCALE, d, progress=False)
+  return d
+
+
+def _config(data_dir, **overrides):
+  cfg = configs.load_config(f"experiments/reactive.py:tiny,data_dir={data_dir},scale={SCALE}")
+  return configs.apply_overrides(cfg, [f"{k}={json.dumps(v)}" for k, v in overrides.items()])
+
+
+def test_tiny_reactive_run_trains_and_evaluates(data_dir, tmp_path):
+  res = loop.train(_config(data_dir), str(tmp_path), tasks.get_task("reactive"), progress=False)
+  rows = metrics.read_metrics(str(tmp_path))
+  evals = [r for r in rows if "eval/phantom_heldout/accuracy" in r]
+  assert evals and 0.0 <= evals[-1]["eval/phantom_heldout/accuracy"] <= 1.0
+  assert evals[-1]["eval/phantom_heldout/n"] > 0
+  assert np.isfinite([r["train/loss"] for r in rows if "train/loss" in r]).all()
+  assert int(res["state"].step) == 4
+
+
+def test_golden_loss_of_one_tiny_step(data_dir):
+  """A fixed batch and seed: the first step's loss is pinned (catches silent changes to model or loss)."""
+  task = tasks.get_task("reactive")
+  cfg = _config(data_dir)
+  graphdef, st = state_lib.init_state(task, cfg, optax.sgd(0.0), seed=0)
+  rng = np.random.default_rng(0)
+  batch = {"obs": rng.integers(0, 255, (2, 2, 64, 85, 3), dtype=np.uint8),
+           "goal": rng.integers(0, 255, (2, 64, 85, 3), dtype=np.uint8),
+           "action": np.asarray([0, 3], np.int32), "acceptable": np.eye(7, dtype=bool)[[0, 3]]}
+  step = jax.jit(state_lib.make_train_step(task, graphdef, optax.sgd(0.0)))
+  _, m = step(st, batch)
+  assert float(m["loss"]) == pytest.approx(GOLDEN_LOSS, abs=2e-4)
+
+
+# Recorded from this implementation (tiny variant, seed 0, the batch above): ~log(7) as an untrained head should.
+GOLDEN_LOSS = 1.96962571
