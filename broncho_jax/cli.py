@@ -47,6 +47,12 @@ def _cmd_bench(args) -> int:
   if args.what == "render":
     from broncho_jax.sim import reports
     result = reports.render_benchmark(batch=args.batch)
+  elif args.what == "policy":
+    from broncho_jax.models import bench_policy
+    result = bench_policy.benchmark_policy()
+  elif args.what == "data":
+    from broncho_jax import bench
+    result = bench.data_benchmark()
   else:
     raise SystemExit(f"unknown benchmark {args.what!r}")
   print(json.dumps(result))
@@ -119,7 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
   train.set_defaults(fn=_cmd_train)
 
   bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
-  bench.add_argument("what", choices=("render",))
+  bench.add_argument("what", choices=("render", "policy", "data"))
   bench.add_argument("--batch", type=int, default=64)
   bench.set_defaults(fn=_cmd_bench)
   return p

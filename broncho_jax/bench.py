@@ -1,0 +1,60 @@
+"""`broncho bench data`: the input pipeline's rate against the demo builder's and the reactive trainer's.
+
+- pipeline_examples_per_s / workers: `data_pipeline.bench` (decode + augment + batch, 0 and >0 workers);
+- write_examples_per_s: TFDS encoding + writing of ready-made episodes alone;
+- build_examples_per_s: the simulator demonstrations builder (plan, fly, render, encode, write), timed on a
+  second build in the same process so XLA compilation is not counted;
+- trainer_examples_per_s: the shared trainer's jitted step on the `small` reactive agent at batch 32 (the
+  CPU configuration, the hungriest consumer here); headroom = pipeline / trainer (target >= 5).
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+
+def builder_rate(scale: float = 0.01) -> float:
+  from data_pipeline import build
+  with tempfile.TemporaryDirectory() as tmp:
+    build.build("demos_phantom", scale, tmp, seed=1, progress=False)   # warm-up: compiles rollout + renderer
+    t0 = time.perf_counter()
+    res = build.build("demos_phantom", scale, tmp, seed=2, progress=False)
+    return res["instances"] / (time.perf_counter() - t0)
+
+
+def trainer_rate(variant: str = "small", batch: int = 32, steps: int = 6) -> float:
+  import optax
+  from broncho_jax.models import reactive
+  from broncho_jax.train import state as state_lib
+  from broncho_jax.train.tasks.reactive import ReactiveTask
+  from ml_collections import ConfigDict
+  task = ReactiveTask()
+  cfg = ConfigDict({"model": reactive.reactive_config(variant).to_dict()})
+  tx = optax.adamw(1e-4)
+  graphdef, st = state_lib.init_state(task, cfg, tx, seed=0)
+  step = jax.jit(state_lib.make_train_step(task, graphdef, tx))
+  rng = np.random.default_rng(0)
+  batch_ = {"obs": rng.integers(0, 255, (batch, 2, 64, 85, 3), dtype=np.uint8),
+            "goal": rng.integers(0, 255, (batch, 64, 85, 3), dtype=np.uint8),
+            "action": rng.integers(0, 7, batch).astype(np.int32),
+            "acceptable": np.eye(7, dtype=bool)[rng.integers(0, 7, batch)]}
+  st, _ = step(st, batch_)
+  jax.block_until_ready(st.params)
+  t0 = time.perf_counter()
+  for _ in range(steps):
+    st, m = step(st, batch_)
+  jax.block_until_ready(m["loss"])
+  return batch * steps / (time.perf_counter() - t0)
+
+
+def data_benchmark() -> dict:
+  from data_pipeline import bench as data_bench
+  out = data_bench.run_data_benchmark()
+  out["write_examples_per_s"] = out.pop("build_examples_per_s")  # TFDS encode + write of ready episodes only
+  out["build_examples_per_s"] = builder_rate()
+  out["trainer_examples_per_s"] = trainer_rate()
+  out["headroom"] = out["pipeline_examples_per_s"] / out["trainer_examples_per_s"]
+  return out
