@@ -114,3 +114,17 @@ def test_batched_env_matches_single_env(small_tree):
   assert obs["subgoal_index"][1] == single.subgoal == 1 and obs["subgoal_index"][0] == 0
   with pytest.raises(ValueError, match="actions must be"):
     batched.step([0, 9])
+
+
+def test_arrow_prompt_marks_the_route_in_red(flights, small_tree):
+  from broncho_jax.sim.camera import scaled_camera
+  env = env_lib.BronchoEnv(small_tree)
+  plan = flights.plans[2]
+  views = env.subgoal_views(plan.target)
+  j = plan.num_subgoals // 2
+  prompt = planner.arrow_prompt(views[j], plan, j, scaled_camera())
+  assert prompt.shape == views[j].shape and prompt.dtype == np.uint8
+  red = (prompt[..., 0] > 200) & (prompt[..., 1] < 60) & (prompt[..., 2] < 60)
+  assert red.sum() > 10 and not ((views[j][..., 0] > 200) & (views[j][..., 1] < 60)).any()
+  big = planner.arrow_prompt(np.repeat(np.repeat(views[j], 4, 0), 4, 1), plan, j, scaled_camera())
+  assert big.shape == (256, 340, 3)
