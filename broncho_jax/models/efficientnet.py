@@ -5,10 +5,14 @@ depthwise kxk, squeeze-excite, 1x1 projection, identity skip with drop-connect),
 swish everywhere, BatchNorm (eps 1e-3, torch momentum 0.01 = Flax 0.99). Random init by default, as ViNT does.
 Inputs are NHWC floats of any size.
 
-Three choices are made for the CPU (ANCHORS.md measured them):
-- depthwise convs are a sum of k*k shifted multiply-adds instead of a grouped convolution: XLA:CPU's grouped conv
-  is ~10x slower here, forward and backward; the shift form is exact and differentiates through slices and pads;
-- pointwise (1x1) convs are plain dots over the channel axis;
+Three choices are made for the CPU (ANCHORS.md measured them; the numbers below are from this 2-core machine):
+- depthwise convs are a sum of k*k shifted multiply-adds instead of a grouped convolution (XLA:CPU's grouped conv
+  is ~10x slower, forward and backward), with a hand-written VJP: autodiff of the shift sum kept every strided
+  window as a separate residual copy, and B0's forward+backward at batch 32 went from ~1.05 s to ~0.83 s with it.
+  Even so the depthwise convs are about half of that time (their kernel gradient -- k*k reductions over the
+  batch -- most of it), BatchNorm in training ~15-20% and squeeze-excite ~15%;
+- pointwise (1x1) convs are plain dots over the channel axis (XLA routes them to YNNPACK; disabling YNNPACK's
+  fusions made the training pass ~3x slower, so the defaults stay);
 - for inference `fold_batchnorm` rewrites every conv+BN pair into a conv with a bias (no per-step normalisation).
 
 Padding. `padding_size=None` pads "SAME" for the actual input (at 64x85 the final map is 2x3). The public
@@ -19,12 +23,15 @@ exactly, for imported checkpoints. Both pads agree whenever every stage's input 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
+
+from broncho_jax.models.layers import BatchNorm, Dense, init_normal, matmul
 
 # The B0 stage table: (repeats, kernel, stride, expand ratio, in channels, out channels); SE ratio 0.25 everywhere.
 B0_STAGES = (
@@ -75,25 +82,69 @@ def same_pads(size: int, kernel: int, stride: int) -> tuple[int, int]:
   return total // 2, total - total // 2
 
 
-def depthwise_conv_shift(x: jax.Array, kernel: jax.Array, stride: int,
-                         pads: Sequence[tuple[int, int]]) -> jax.Array:
-  """Depthwise conv (x NHWC, kernel (kh, kw, C)) as a sum of kh*kw strided slices times per-channel taps.
+def _window(xp: jax.Array, i: int, j: int, ho: int, wo: int, stride: int) -> jax.Array:
+  """Tap (i, j) of a padded input: the (B, ho, wo, C) strided window a stride-`stride` kernel reads."""
+  return jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1,
+                                          xp.shape[3]), (1, stride, stride, 1))
 
-  Equal to lax.conv_general_dilated with feature_group_count=C; its gradient is slices/pads and reductions,
-  which XLA:CPU fuses into a few loops instead of the slow grouped-conv backward.
-  """
+
+def _shift_sum(xp: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
   kh, kw, _ = kernel.shape
-  xp = jnp.pad(x, ((0, 0), tuple(pads[0]), tuple(pads[1]), (0, 0)))
   ho = (xp.shape[1] - kh) // stride + 1
   wo = (xp.shape[2] - kw) // stride + 1
   out = None
   for i in range(kh):
     for j in range(kw):
-      tap = jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + (ho - 1) * stride + 1,
-                                             j + (wo - 1) * stride + 1, xp.shape[3]), (1, stride, stride, 1))
-      term = tap * kernel[i, j]
+      term = _window(xp, i, j, ho, wo, stride) * kernel[i, j]
       out = term if out is None else out + term
   return out
+
+
+def _pad_hw(x: jax.Array, pads) -> jax.Array:
+  return jnp.pad(x, ((0, 0), tuple(pads[0]), tuple(pads[1]), (0, 0)))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _depthwise(x: jax.Array, kernel: jax.Array, stride: int, pads) -> jax.Array:
+  return _shift_sum(_pad_hw(x, pads), kernel, stride)
+
+
+def _depthwise_fwd(x, kernel, stride, pads):
+  return _depthwise(x, kernel, stride, pads), (x, kernel)
+
+
+def _depthwise_bwd(stride, pads, res, dy):
+  """Hand-written backward. Autodiff of the shift sum stores every strided window as its own residual copy
+  (k*k full-size tensors per layer); here the input gradient is one more shift sum (the transposed conv: dy
+  dilated by the stride, the kernel flipped) and the kernel gradient reads the windows straight from x."""
+  x, kernel = res
+  kh, kw, _ = kernel.shape
+  (pt, pb), (pl, pr) = pads
+  h, w = x.shape[1:3]
+  ho, wo = dy.shape[1:3]
+  extra_h = h + pt + pb - ((ho - 1) * stride + kh)   # rows of the padded input no window reaches
+  extra_w = w + pl + pr - ((wo - 1) * stride + kw)
+  zero = jnp.zeros((), dy.dtype)
+  dyp = jax.lax.pad(dy, zero, ((0, 0, 0), (kh - 1, kh - 1 + extra_h, stride - 1),
+                               (kw - 1, kw - 1 + extra_w, stride - 1), (0, 0, 0)))
+  dx = _shift_sum(dyp, kernel[::-1, ::-1], 1)[:, pt:pt + h, pl:pl + w]
+  xp = _pad_hw(x, pads)
+  dk = jnp.stack([jnp.stack([jnp.sum(_window(xp, i, j, ho, wo, stride) * dy, axis=(0, 1, 2))
+                             for j in range(kw)]) for i in range(kh)])
+  return dx, dk
+
+
+_depthwise.defvjp(_depthwise_fwd, _depthwise_bwd)
+
+
+def depthwise_conv_shift(x: jax.Array, kernel: jax.Array, stride: int,
+                         pads: Sequence[tuple[int, int]]) -> jax.Array:
+  """Depthwise conv (x NHWC, kernel (kh, kw, C)) as a sum of kh*kw strided windows times per-channel taps.
+
+  Equal to lax.conv_general_dilated with feature_group_count=C (values and gradients, see the tests), ~10x
+  faster on XLA:CPU, whose grouped-conv kernels (forward and backward) are slow.
+  """
+  return _depthwise(x, kernel, int(stride), tuple(tuple(int(v) for v in p) for p in pads))
 
 
 def depthwise_conv_grouped(x: jax.Array, kernel: jax.Array, stride: int,
@@ -122,7 +173,6 @@ class ConvBN(nnx.Module):
                pad_rule: str = "same", depthwise: str = "shift", rngs: nnx.Rngs):
     self.kind, self.k, self.stride, self.pad_rule, self.depthwise = kind, kernel, stride, pad_rule, depthwise
     self.nominal_hw = None if nominal_hw is None else tuple(int(v) for v in nominal_hw)
-    key = rngs.params()
     # He-normal with fan-out, as the TF EfficientNet initialises its convs (the torch library leaves torch's default).
     if kind == "full":
       shape, fan_out = (kernel, kernel, cin, cout), kernel * kernel * cout
@@ -133,9 +183,9 @@ class ConvBN(nnx.Module):
       shape, fan_out = (kernel, kernel, cout), kernel * kernel
     else:
       raise ValueError(f"unknown conv kind {kind!r}")
-    self.kernel = nnx.Param(jax.random.normal(key, shape, jnp.float32) * math.sqrt(2.0 / fan_out))
+    self.kernel = nnx.Param(init_normal(rngs, shape, math.sqrt(2.0 / fan_out)))
     self.bias: nnx.Param | None = nnx.data(None)   # data, not static: folding assigns a Param later
-    self.bn: nnx.BatchNorm | None = nnx.BatchNorm(cout, momentum=bn_momentum, epsilon=bn_eps, rngs=rngs)
+    self.bn: BatchNorm | None = BatchNorm(cout, bn_momentum, bn_eps)
 
   def pads(self, hw: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
     if self.pad_rule == "symmetric":
@@ -147,7 +197,7 @@ class ConvBN(nnx.Module):
   def __call__(self, x: jax.Array) -> jax.Array:
     w = self.kernel[...]
     if self.kind == "pointwise":
-      y = x @ w
+      y = matmul(x, w)
     elif self.kind == "depthwise":
       conv = depthwise_conv_shift if self.depthwise == "shift" else depthwise_conv_grouped
       y = conv(x, w, self.stride, self.pads(x.shape[1:3]))
@@ -180,8 +230,8 @@ class MBConv(nnx.Module):
     self.dw = ConvBN(mid, mid, "depthwise", kernel, stride, nominal_hw=nominal_hw, depthwise=cfg.depthwise,
                      rngs=rngs, **bn)
     squeezed = max(1, int(cin * SE_RATIO))   # from the block's input width, as in the reference
-    self.se_reduce = nnx.Linear(mid, squeezed, rngs=rngs)
-    self.se_expand = nnx.Linear(squeezed, mid, rngs=rngs)
+    self.se_reduce = Dense(mid, squeezed, rngs=rngs)
+    self.se_expand = Dense(squeezed, mid, rngs=rngs)
     self.project = ConvBN(mid, cout, "pointwise", rngs=rngs, **bn)
     self.skip = stride == 1 and cin == cout
     # Drop-connect drops the whole residual branch per sample (stochastic depth), hence the broadcast mask.
@@ -244,7 +294,7 @@ def _down(hw: tuple[int, int] | None, stride: int) -> tuple[int, int] | None:
 def fold_batchnorm(model: nnx.Module) -> nnx.Module:
   """A copy of `model` with every ConvBN folded (inference only: BN then uses its running statistics)."""
   folded = nnx.clone(model)
-  for _, module in folded.iter_modules():
+  for _, module in nnx.iter_modules(folded):
     if isinstance(module, ConvBN):
       module.fold_batchnorm()
   folded.eval()

@@ -1,0 +1,99 @@
+"""Benchmarks of the reactive agent on this machine: control-step latency and training throughput.
+
+`benchmark_policy()` returns
+  {"step_ms_p50_late", "step_ms_p99_late", "step_ms_p50_early", "step_ms_p99_early",
+   "train_samples_per_s", "batch", "params"}
+- step_ms_*: the streaming control step (policy_step.stream_step) at batch 1 in steady state: a new frame every
+  call, the goal unchanged (late fusion: its embedding cached, one backbone pass; early fusion: two passes);
+- train_samples_per_s: a full jitted train step at `batch` (forward in training mode with BatchNorm batch
+  statistics, dropout and drop-connect; softmax cross-entropy; backward; AdamW) on random data;
+- params: parameters of the (early-fusion) network.
+
+The train step timed is the shared training core's (`broncho_jax.train.state.make_train_step`), so the
+figure is what `broncho train` runs.
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx
+
+from broncho_jax.models import policy_step
+from broncho_jax.models.gnm import build_policy
+from broncho_jax.models.reactive import count_params
+
+def random_batch(key: jax.Array, batch: int, context: int, hw: tuple[int, int] = (64, 85),
+                 num_actions: int = 7) -> dict[str, jax.Array]:
+  k1, k2, k3 = jax.random.split(key, 3)
+  action = jax.random.randint(k3, (batch,), 0, num_actions)
+  return {"obs": jax.random.uniform(k1, (batch, context + 1) + hw + (3,)),
+          "goal": jax.random.uniform(k2, (batch,) + hw + (3,)),
+          "action": action, "acceptable": jax.nn.one_hot(action, num_actions) > 0}
+
+
+def _percentiles(times_s: list[float]) -> tuple[float, float]:
+  ms = np.asarray(times_s) * 1e3
+  return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+
+
+def bench_stream(model: nnx.Module, steps: int = 100, warmup: int = 5, hw: tuple[int, int] = (64, 85),
+                 seed: int = 0) -> tuple[float, float]:
+  """(p50, p99) ms of the batch-1 streaming step with a fresh frame each call and the goal unchanged."""
+  params = policy_step.stream_params(model)
+  state = policy_step.init_stream_state(params, 1)
+  frames = np.random.default_rng(seed).random((8, 1) + hw + (3,), np.float32)
+  frames = [jax.device_put(f) for f in frames]   # on device before timing: the runtime's camera path is separate
+  goal = frames[0]
+  changed, same = jnp.ones((1,), bool), jnp.zeros((1,), bool)
+  _, _, state = policy_step.stream_step(params, state, frames[0], goal, changed)
+  times = []
+  for i in range(warmup + steps):
+    t0 = time.perf_counter()
+    logits, topk, state = policy_step.stream_step(params, state, frames[i % len(frames)], goal, same)
+    jax.block_until_ready((logits, topk))
+    if i >= warmup:
+      times.append(time.perf_counter() - t0)
+  return _percentiles(times)
+
+
+def bench_train(variant: str = "paper", batch: int = 32, steps: int = 5, warmup: int = 2, seed: int = 0,
+                fusion: str = "early") -> float:
+  """Training samples/s of the shared trainer's jitted step (forward in training mode, cross-entropy,
+  backward, AdamW as ViNT: lr 5e-4, weight decay 0.01) on random data; median step time over `steps`."""
+  from ml_collections import ConfigDict
+
+  from broncho_jax.models.reactive import reactive_config
+  from broncho_jax.train import state as state_lib
+  from broncho_jax.train.tasks.reactive import ReactiveTask
+  task = ReactiveTask()
+  cfg = ConfigDict({"model": reactive_config(variant, fusion=fusion).to_dict()})
+  tx = optax.adamw(5e-4, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.01)
+  graphdef, state = state_lib.init_state(task, cfg, tx, seed)
+  step_fn = jax.jit(state_lib.make_train_step(task, graphdef, tx))
+  data = random_batch(jax.random.key(seed), batch, cfg.model.context_size)
+  times = []
+  for i in range(warmup + steps):
+    t0 = time.perf_counter()
+    state, metrics = step_fn(state, data)
+    jax.block_until_ready(metrics)
+    if i >= warmup:
+      times.append(time.perf_counter() - t0)
+  return float(batch / np.median(times))
+
+
+def benchmark_policy(variant: str = "paper", stream_steps: int = 100, train_steps: int = 5, batch: int = 32,
+                     seed: int = 0, train: bool = True) -> dict[str, Any]:
+  """The reactive agent's benchmark JSON (see the module docstring). `train=False` skips the train step."""
+  late = build_policy("reactive", variant, seed=seed, fusion="late")
+  early = build_policy("reactive", variant, seed=seed, fusion="early")
+  p50_late, p99_late = bench_stream(late, stream_steps, seed=seed)
+  p50_early, p99_early = bench_stream(early, stream_steps, seed=seed)
+  return {"step_ms_p50_late": round(p50_late, 3), "step_ms_p99_late": round(p99_late, 3),
+          "step_ms_p50_early": round(p50_early, 3), "step_ms_p99_early": round(p99_early, 3),
+          "train_samples_per_s": round(bench_train(variant, batch, train_steps, seed=seed), 2) if train else None,
+          "batch": batch, "params": count_params(early)}

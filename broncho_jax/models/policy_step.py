@@ -1,0 +1,161 @@
+"""The streaming control step of the reactive agent: one jitted pure function per control cycle.
+
+Every cycle brings one new frame. The embeddings of the previous P frames are kept in the stream state, so a
+cycle encodes only the new frame; with late fusion the goal embedding is cached too and recomputed only when
+the subgoal changes. One cycle therefore runs
+  late fusion:  one backbone pass (obs encoder on the new frame), plus one more on a subgoal change;
+  early fusion: two (obs encoder on the new frame, goal encoder on [new frame, goal]) -- the goal encoder
+                sees the current frame, so nothing about the goal can be cached.
+The step returns the logits and the top-K actions (best first) that the consensus with the strategic agent needs.
+
+Parameters are prepared once with `stream_params(model)`: BatchNorm folded into the conv weights (inference uses
+running statistics), dropout off, and the NNX module split into a static graph definition and a state pytree.
+`stream_step` merges them inside jit, so it is a pure function over pytrees: vmappable, exportable with
+jax.export, and equal to the full forward on the same frames (tests/models/test_models.py proves it).
+
+At the first step of an episode (`started` False) the history is padded by repeating the first frame, which
+is the convention the training data uses for the first steps of an episode.
+
+`history_step` is the same control step for policies that need the raw frames (GNM stacks pixels): it keeps the
+last P frames in its state and runs the whole forward each cycle.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import nnx, struct
+
+from broncho_jax.models.efficientnet import ConvBN, fold_batchnorm
+from broncho_jax.models.layers import Dense
+from broncho_jax.models.reactive import ReactiveAgent
+
+MAX_TOP_K = 5
+
+
+@struct.dataclass
+class StreamParams:
+  """A folded, eval-mode policy (ReactiveAgent, or GNM for `history_step`) as (graph definition, weights)."""
+  graphdef: nnx.GraphDef = struct.field(pytree_node=False)
+  state: nnx.State
+
+  @property
+  def model(self) -> ReactiveAgent:
+    return nnx.merge(self.graphdef, self.state)
+
+
+class StreamState(NamedTuple):
+  obs_emb: jax.Array    # (B, P, d): embeddings of the P previous frames, oldest first
+  goal_emb: jax.Array   # (B, d): the cached goal embedding (late fusion; unused for early fusion)
+  started: jax.Array    # (B,) bool: a frame has been seen in this episode
+  has_goal: jax.Array   # (B,) bool: goal_emb holds the current subgoal's embedding
+
+
+def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.float32) -> StreamParams:
+  """Inference parameters for the streaming step (the model itself is left untouched).
+
+  `matmul_dtype=jnp.bfloat16` stores the kernels of every dot (1x1 convs, projections, transformer, MLP) in
+  bfloat16; activations stay float32 and the dots accumulate in float32. A batch-1 step is bound by the bytes
+  of weights it streams from memory (~70 MB in float32 for late fusion), so this halves most of that traffic;
+  logits then differ by ~1e-2 relative from the float32 step.
+  """
+  prepared = fold_batchnorm(model) if fold else nnx.clone(model)
+  prepared.eval()
+  if jnp.dtype(matmul_dtype) != jnp.float32:
+    cast_matmul_kernels(prepared, matmul_dtype)
+  graphdef, state = nnx.split(prepared)
+  return StreamParams(graphdef, state)
+
+
+def cast_matmul_kernels(model: nnx.Module, dtype: Any) -> None:
+  """Casts (in place) the kernels that feed dots: Dense layers and pointwise convs; depthwise/stem stay float32."""
+  for _, module in nnx.iter_modules(model):
+    if isinstance(module, Dense) or (isinstance(module, ConvBN) and module.kind == "pointwise"):
+      module.kernel.set_value(module.kernel[...].astype(dtype))
+
+
+def init_stream_state(params: StreamParams, batch_size: int = 1) -> StreamState:
+  """The state at the start of an episode: nothing seen, no goal embedded."""
+  cfg = params.model.cfg
+  d, p = cfg.d_model, cfg.context_size
+  return StreamState(obs_emb=jnp.zeros((batch_size, p, d), jnp.float32),
+                     goal_emb=jnp.zeros((batch_size, d), jnp.float32),
+                     started=jnp.zeros((batch_size,), bool),
+                     has_goal=jnp.zeros((batch_size,), bool))
+
+
+def reset_episodes(state: StreamState, done: jax.Array) -> StreamState:
+  """Forgets history and goal for the batch rows where `done` is True (batched closed-loop evaluation)."""
+  keep = ~jnp.asarray(done, bool)
+  return state._replace(started=state.started & keep, has_goal=state.has_goal & keep)
+
+
+def _stream_step(params: StreamParams, state: StreamState, frame: jax.Array, goal: jax.Array,
+                 goal_changed: jax.Array, k: int) -> tuple[jax.Array, jax.Array, StreamState]:
+  model = params.model
+  b = frame.shape[0]
+  emb = model.encode_obs(frame)                                   # (B, d): the only obs-encoder pass
+  history = jnp.where(state.started[:, None, None], state.obs_emb, emb[:, None])
+  obs_emb = jnp.concatenate([history, emb[:, None]], axis=1)     # (B, P+1, d), oldest first
+  if model.cfg.fusion == "late":
+    need = jnp.broadcast_to(jnp.asarray(goal_changed, bool), (b,)) | ~state.has_goal
+    # lax.cond runs the goal encoder only on cycles where some row's subgoal changed.
+    goal_emb = jax.lax.cond(
+        jnp.any(need),
+        lambda: jnp.where(need[:, None], model.encode_goal(goal), state.goal_emb),
+        lambda: state.goal_emb)
+  else:
+    goal_emb = model.encode_goal(goal, frame)
+  logits = model.decide(obs_emb, goal_emb)
+  _, topk = jax.lax.top_k(logits, k)
+  new_state = StreamState(obs_emb=obs_emb[:, 1:], goal_emb=goal_emb,
+                          started=jnp.ones((b,), bool), has_goal=jnp.ones((b,), bool))
+  return logits, topk, new_state
+
+
+@functools.partial(jax.jit, static_argnames=("k",))
+def stream_step(params: StreamParams, state: StreamState, frame: jax.Array, goal: jax.Array,
+                goal_changed: jax.Array | bool, k: int = MAX_TOP_K) -> tuple[jax.Array, jax.Array, StreamState]:
+  """One control cycle: frame (B, H, W, 3), goal (B, H, W, 3), goal_changed (B,) or scalar bool.
+
+  Returns logits (B, A), the top-k action indices (B, k) in decreasing logit order, and the new state.
+  """
+  if not 1 <= k <= MAX_TOP_K:
+    raise ValueError(f"top-k must be in 1..{MAX_TOP_K}, got {k}")
+  return _stream_step(params, state, frame, goal, goal_changed, k)
+
+
+class HistoryState(NamedTuple):
+  frames: jax.Array     # (B, P, H, W, 3): the P previous frames, oldest first
+  started: jax.Array    # (B,) bool
+
+
+def init_history_state(params: StreamParams, batch_size: int = 1, hw: tuple[int, int] = (64, 85)) -> HistoryState:
+  p = params.model.cfg.context_size
+  return HistoryState(jnp.zeros((batch_size, p) + tuple(hw) + (3,), jnp.float32), jnp.zeros((batch_size,), bool))
+
+
+@functools.partial(jax.jit, static_argnames=("k",))
+def history_step(params: StreamParams, state: HistoryState, frame: jax.Array, goal: jax.Array,
+                 k: int = MAX_TOP_K) -> tuple[jax.Array, jax.Array, HistoryState]:
+  """The control step of a policy that needs raw frames (GNM stacks pixels, so no embedding can be cached):
+  keeps the last P frames and runs the full forward. Same outputs as `stream_step`; works for any model with
+  the `(obs_BxTxHxWx3, goal) -> logits` signature, the reactive agent included (at full cost)."""
+  frame = frame.astype(jnp.float32) / 255.0 if frame.dtype == jnp.uint8 else frame
+  history = jnp.where(state.started[:, None, None, None, None], state.frames, frame[:, None])
+  obs = jnp.concatenate([history, frame[:, None]], axis=1)
+  logits = params.model(obs, goal)
+  _, topk = jax.lax.top_k(logits, k)
+  return logits, topk, HistoryState(obs[:, 1:], jnp.ones_like(state.started))
+
+
+def full_forward_logits(params: StreamParams, obs: jax.Array, goal: jax.Array) -> jax.Array:
+  """The non-streaming forward on the same folded parameters (obs (B, P+1, H, W, 3)), for tests and checks."""
+  return _full_forward(params, obs, goal)
+
+
+@jax.jit
+def _full_forward(params: StreamParams, obs: jax.Array, goal: jax.Array) -> jax.Array:
+  return params.model(obs, goal)

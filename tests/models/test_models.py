@@ -1,0 +1,302 @@
+"""Models: shapes, parameter counts, the CPU depthwise conv, BN folding, streaming == full forward, torch parity.
+
+Compiles dominate the runtime, so models are tiny except where the paper size is the point (parameter count
+via eval_shape, torch parity of the paper-size transformer head and MBConv block).
+"""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from broncho_jax.actions import NUM_ACTIONS
+from broncho_jax.models import efficientnet as E
+from broncho_jax.models import policy_step as PS
+from broncho_jax.models import torch_import as TI
+from broncho_jax.models.layers import BatchNorm
+from broncho_jax.models.gnm import GNM, build_policy, gnm_config
+from broncho_jax.models.reactive import ActionHead, ReactiveAgent, ReactiveConfig, count_params, reactive_config
+
+H, W = 64, 85
+
+
+def _images(seed, shape):
+  return jax.random.uniform(jax.random.key(seed), shape, jnp.float32)
+
+
+def _randomize_bn(model, seed=0):
+  """Non-trivial running statistics and affine BN parameters (init values would hide folding mistakes)."""
+  rng = np.random.default_rng(seed)
+  for _, m in nnx.iter_modules(model):
+    if isinstance(m, BatchNorm):
+      c = m.mean.shape[0]
+      # device_put, not jnp.asarray: the latter compiles a conversion per new shape.
+      for var, value in ((m.mean, 0.1 * rng.standard_normal(c)), (m.var, 0.5 + rng.random(c)),
+                         (m.scale, 0.5 + rng.random(c)), (m.bias, 0.1 * rng.standard_normal(c))):
+        var.set_value(jax.device_put(value.astype(np.float32)))
+  return model
+
+
+# The streaming tests run late fusion with the causal mask and early fusion with the full one, so that together
+# they cover both masks; each model and its jitted forward are built once and shared (compiles dominate).
+MASK = {"late": "causal", "early": "full"}
+
+
+@functools.lru_cache(maxsize=None)
+def _tiny(fusion):
+  model = ReactiveAgent(reactive_config("tiny", fusion=fusion, mask=MASK[fusion]), rngs=nnx.Rngs(0))
+  _randomize_bn(model)
+  model.eval()
+  return model
+
+
+@functools.lru_cache(maxsize=None)
+def _tiny_forward(fusion):
+  graphdef, state = nnx.split(_tiny(fusion))
+  return jax.jit(lambda s, o, g: nnx.merge(graphdef, s)(o, g)), state
+
+
+@functools.lru_cache(maxsize=None)
+def _tiny_stream(fusion):
+  return PS.stream_params(_tiny(fusion))
+
+
+def _out_shape(module, *args):
+  """Output shape of module(*args) by abstract tracing (no compile), train-mode BN updates included."""
+  graphdef, state = nnx.split(module)
+  return jax.eval_shape(lambda s, *a: nnx.merge(graphdef, s)(*a), state, *args).shape
+
+
+def _run(module, *args, method="__call__"):
+  graphdef, state = nnx.split(module)
+  return jax.jit(lambda s, *a: getattr(nnx.merge(graphdef, s), method)(*a))(state, *args)
+
+
+# ------------------------------------------------------------------ shapes and sizes
+
+@pytest.mark.parametrize("fusion", ["early", "late"])
+@pytest.mark.parametrize("mask", ["full", "causal"])
+def test_reactive_shapes_every_fusion_and_mask(fusion, mask):
+  model = ReactiveAgent(reactive_config("tiny", fusion=fusion, mask=mask), rngs=nnx.Rngs(0))
+  assert _out_shape(model, jnp.zeros((3, 2, H, W, 3)), jnp.zeros((3, H, W, 3))) == (3, NUM_ACTIONS)
+  assert model.goal_encoder.stem.kernel.shape[2] == (6 if fusion == "early" else 3)
+
+
+def test_tiny_forward_runs_and_causal_mask_hides_the_goal_from_observations():
+  fwd, state = _tiny_forward("late")
+  obs, goal = _images(0, (2, 2, H, W, 3)), _images(1, (2, H, W, 3))
+  logits = fwd(state, obs, goal)
+  assert logits.shape == (2, NUM_ACTIONS) and bool(jnp.all(jnp.isfinite(logits)))
+  head = _tiny("late").head
+  tokens = _images(2, (1, 3, 32))
+  run = jax.jit(lambda t: head.layers[0](t + head.positions[...], jnp.tril(jnp.ones((3, 3), bool))))
+  moved = tokens.at[:, 2].add(1.0)   # the goal token is last: under a causal mask the others cannot see it
+  np.testing.assert_allclose(run(tokens)[:, :2], run(moved)[:, :2], atol=1e-6)
+
+
+def test_configs_round_trip_through_configdict():
+  ml_collections = pytest.importorskip("ml_collections")
+  cfg = reactive_config("small", fusion="late", padding_size=(224, 224))
+  assert ReactiveConfig.from_dict(ml_collections.ConfigDict(cfg.to_dict())) == cfg
+  with pytest.raises(ValueError):
+    reactive_config("huge")
+
+
+def test_paper_parameter_count_is_vints_used_count():
+  model = nnx.eval_shape(lambda: ReactiveAgent(reactive_config("paper"), rngs=nnx.Rngs(0)))
+  n = count_params(model)
+  assert abs(n - 22.9e6) < 0.1e6, n       # ViNT's used parameters (29.7M registered, 22.9M run)
+  assert count_params(model.obs_encoder) == 4_007_548   # B0 without its classifier
+  late = nnx.eval_shape(lambda: ReactiveAgent(reactive_config("paper", fusion="late"), rngs=nnx.Rngs(0)))
+  assert n - count_params(late) == 3 * 32 * 9             # only the goal stem's 3 extra input channels differ
+
+
+def test_padding_modes_give_2x3_and_vints_2x2_maps():
+  for size, hw in ((None, (2, 3)), ((224, 224), (2, 2))):
+    net = E.EfficientNet(E.EfficientNetConfig(width=0.25, depth=0.25, padding_size=size), rngs=nnx.Rngs(0))
+    assert _out_shape(net, jnp.zeros((1, H, W, 3)))[1:3] == hw
+
+
+def test_gnm_shapes_and_its_history_step_equals_the_forward():
+  model = GNM(gnm_config("tiny"), rngs=nnx.Rngs(0))
+  _randomize_bn(model, seed=1)
+  model.eval()
+  frames, goal = _images(0, (3, 2, H, W, 3)), _images(1, (2, H, W, 3))
+  params = PS.stream_params(model)
+  state = PS.init_history_state(params, batch_size=2)
+  for t in range(3):
+    logits, topk, state = PS.history_step(params, state, frames[t], goal, k=2)
+  assert logits.shape == (2, NUM_ACTIONS) and topk.shape == (2, 2)
+  np.testing.assert_allclose(logits, _run(model, frames[1:3].swapaxes(0, 1), goal), rtol=1e-4, atol=1e-5)
+  gnm6 = nnx.eval_shape(lambda: GNM(gnm_config("paper", context_size=5), rngs=nnx.Rngs(0)))
+  assert gnm6.obs_encoder.stem.kernel.shape[2] == 18 and gnm6.goal_encoder.stem.kernel.shape[2] == 21
+  vint = nnx.eval_shape(lambda: build_policy("vint", "tiny"))
+  assert (vint.cfg.fusion, vint.cfg.mask) == ("early", "full")   # ViNT's public network
+
+
+# ------------------------------------------------------------------ CPU kernels and folding
+
+@pytest.mark.parametrize("k,stride,hw", [(3, 1, (9, 11)), (5, 2, (9, 12))])
+def test_shift_depthwise_equals_grouped_conv_values_and_gradients(k, stride, hw):
+  x = _images(0, (2,) + hw + (5,)) - 0.5
+  w = _images(1, (k, k, 5)) - 0.5
+  pads = (E.same_pads(hw[0], k, stride), E.same_pads(hw[1], k, stride))
+  cot = _images(2, (2, -(-hw[0] // stride), -(-hw[1] // stride), 5))
+
+  def value_and_grads(conv):
+    f = lambda x, w: conv(x, w, stride, pads)
+    return jax.jit(lambda x, w: (f(x, w), jax.grad(lambda x, w: jnp.sum(f(x, w) * cot), argnums=(0, 1))(x, w)))
+
+  (y_ref, g_ref), (y, g) = (value_and_grads(c)(x, w) for c in (E.depthwise_conv_grouped, E.depthwise_conv_shift))
+  np.testing.assert_allclose(y, y_ref, atol=1e-5)
+  for a, b in zip(g, g_ref):
+    np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+class _StemAndBlock(nnx.Module):
+
+  def __init__(self):
+    self.stem = E.ConvBN(3, 8, "full", 3, 2, bn_momentum=0.99, bn_eps=1e-3, rngs=nnx.Rngs(1))
+    self.block = E.MBConv(8, 16, 5, 2, 6, 0.0, None, E.EfficientNetConfig(), rngs=nnx.Rngs(0))
+
+  def __call__(self, x):
+    return self.block(E.swish(self.stem(x)))
+
+
+def test_batchnorm_folding_keeps_inference_outputs():
+  """On one expanding MBConv block (every ConvBN kind but the stem); the streaming tests below compare a
+  folded whole network with the unfolded one as well."""
+  net = _StemAndBlock()
+  _randomize_bn(net, seed=3)
+  net.eval()
+  folded = E.fold_batchnorm(net)
+  assert not any(isinstance(m, BatchNorm) for _, m in nnx.iter_modules(folded))
+  x = _images(0, (2, 15, 21, 3))
+  np.testing.assert_allclose(_run(folded, x), _run(net, x), rtol=1e-4, atol=1e-5)
+
+
+# ------------------------------------------------------------------ streaming step
+
+@pytest.mark.parametrize("fusion", ["late", "early"])
+def test_stream_step_equals_full_forward_across_goal_change(fusion):
+  fwd, state = _tiny_forward(fusion)   # the unfolded eval model: checks folding and caching together
+  params = _tiny_stream(fusion)
+  stream = PS.init_stream_state(params, batch_size=2)
+  frames = _images(0, (5, 2, H, W, 3))
+  goals = [_images(1, (2, H, W, 3)), _images(2, (2, H, W, 3))]
+  prev = frames[0]
+  for t in range(5):
+    goal = goals[0] if t < 3 else goals[1]   # the subgoal switches at step 3
+    changed = jnp.full((2,), t in (0, 3))
+    logits, topk, stream = PS.stream_step(params, stream, frames[t], goal, changed, k=3)
+    full = fwd(state, jnp.stack([prev, frames[t]], axis=1), goal)
+    np.testing.assert_allclose(logits, full, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(topk, np.argsort(-np.asarray(logits), axis=-1)[:, :3])
+    prev = frames[t]   # the first step pads the history with the first frame itself
+
+
+def test_late_fusion_keeps_the_cached_goal_until_it_changes():
+  params = _tiny_stream("late")   # batch 2 and k=3 as above: the same compiled step
+  stream = PS.init_stream_state(params, batch_size=2)
+  frame, g1, g2 = _images(0, (2, H, W, 3)), _images(1, (2, H, W, 3)), _images(2, (2, H, W, 3))
+  yes, no = jnp.ones((2,), bool), jnp.zeros((2,), bool)
+  _, _, stream = PS.stream_step(params, stream, frame, g1, yes, k=3)
+  stale, _, _ = PS.stream_step(params, stream, frame, g2, no, k=3)   # not flagged: g1's embedding stays
+  fresh, _, _ = PS.stream_step(params, stream, frame, g1, no, k=3)
+  np.testing.assert_array_equal(stale, fresh)
+  only_row0 = jnp.array([True, False])
+  switched, topk, _ = PS.stream_step(params, stream, frame, g2, only_row0, k=3)
+  assert not np.allclose(switched[0], fresh[0])
+  np.testing.assert_array_equal(switched[1], fresh[1])   # a per-row flag: row 1 keeps its goal
+  assert topk.shape == (2, 3) and np.all(np.diff(np.take_along_axis(np.asarray(switched), topk, 1)) <= 0)
+
+
+# ------------------------------------------------------------------ torch import parity
+
+@pytest.fixture(scope="module")
+def tref():
+  torch = pytest.importorskip("torch", exc_type=ImportError)   # also skip a torch that fails to import
+  torch.set_num_threads(1)
+  torch.manual_seed(0)
+  from tests.models import torch_reference
+  return torch, torch_reference
+
+
+def _nchw(torch, x):
+  return torch.from_numpy(np.asarray(x).transpose(0, 3, 1, 2).copy())
+
+
+@pytest.mark.parametrize("mask", ["full", "causal"])
+def test_torch_parity_transformer_head_paper_size(tref, mask):
+  torch, ref = tref
+  dec = ref.Decoder(512, 3, (256, 128, 64, 32), 4, 4, 2048).eval()
+  cls = torch.nn.Linear(32, NUM_ACTIONS)
+  sd = {f"decoder.{k}": v for k, v in dec.state_dict().items()}
+  sd.update({f"action_predictor.0.{k}": v for k, v in cls.state_dict().items()})
+  head = ActionHead(reactive_config("paper", mask=mask), rngs=nnx.Rngs(0))
+  head.eval()
+  rep = TI.import_action_head(head, sd, strict=True)
+  assert not rep.kept_init and any(k.startswith("decoder.sa_layer.") for k in rep.ignored)
+  tokens = np.random.default_rng(0).standard_normal((2, 3, 512)).astype(np.float32)
+  tmask = torch.nn.Transformer.generate_square_subsequent_mask(3) if mask == "causal" else None
+  with torch.no_grad():
+    want = cls(dec(torch.from_numpy(tokens), tmask)).numpy()
+  np.testing.assert_allclose(_run(head, tokens), want, rtol=1e-4, atol=2e-5)
+
+
+@pytest.mark.parametrize("cin,cout,k,s,hw", [(24, 40, 5, 2, (15, 21)), (40, 40, 5, 1, (8, 11))])
+def test_torch_parity_one_mbconv_block(tref, cin, cout, k, s, hw):
+  torch, ref = tref
+  tblock = ref.randomize_batchnorm(ref.MBConvBlock(cin, cout, k, s, 6, image_size=56)).eval()
+  block = E.MBConv(cin, cout, k, s, 6, 0.0, (56, 56), E.EfficientNetConfig(), rngs=nnx.Rngs(0))
+  block.eval()
+  TI.import_mbconv(block, tblock.state_dict())
+  x = np.random.default_rng(1).standard_normal((2,) + hw + (cin,)).astype(np.float32)
+  with torch.no_grad():
+    want = tblock(_nchw(torch, x)).numpy().transpose(0, 2, 3, 1)
+  np.testing.assert_allclose(_run(block, x), want, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("fusion", ["early", pytest.param("late", marks=pytest.mark.slow)])
+def test_torch_parity_whole_vint_network(tref, fusion):
+  """The whole ViNT network (paper widths for `early`, a quarter-width backbone for `late` to save time)."""
+  torch, ref = tref
+  width = 1.0 if fusion == "early" else 0.25
+  tnet = ref.randomize_batchnorm(ref.ViNT(context=1, width=width, late=fusion == "late")).eval()
+  sd = tnet.state_dict()
+  cfg = TI.vint_config_from_state_dict(TI.to_numpy(sd), width=width, normalize=False)
+  assert (cfg.context_size, cfg.fusion, cfg.padding_size) == (1, fusion, (224, 224))
+  model = ReactiveAgent(cfg, rngs=nnx.Rngs(0))
+  rep = TI.import_vint(model, sd)
+  assert not rep.unused and not rep.kept_init
+  assert any(k.startswith("obs_encoder._fc.") for k in rep.ignored)
+  model.eval()
+  rng = np.random.default_rng(2)
+  obs = rng.uniform(-1, 1, (2, 2, H, W, 3)).astype(np.float32)
+  goal = rng.uniform(-1, 1, (2, H, W, 3)).astype(np.float32)
+  with torch.no_grad():
+    t_obs = torch.cat([_nchw(torch, obs[:, 0]), _nchw(torch, obs[:, 1])], 1)
+    want = tnet(t_obs, _nchw(torch, goal)).numpy()
+  got = PS.full_forward_logits(PS.stream_params(model), obs, goal)   # folded BN, as the runtime runs it
+  np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-4)
+
+
+def test_torch_parity_gnm(tref):
+  torch, ref = tref
+  tnet = ref.randomize_batchnorm(ref.GNM(context=1, width=0.5, obs_enc=64, goal_hidden=64, goal_enc=48,
+                                         hidden=(32, 16))).eval()
+  sd = tnet.state_dict()
+  cfg = TI.gnm_config_from_state_dict(TI.to_numpy(sd), width=0.5, normalize=False)
+  model = GNM(cfg, rngs=nnx.Rngs(0))
+  rep = TI.import_gnm(model, sd)
+  assert not rep.unused and not rep.kept_init
+  model.eval()
+  rng = np.random.default_rng(3)
+  obs = rng.uniform(-1, 1, (2, 2, H, W, 3)).astype(np.float32)
+  goal = rng.uniform(-1, 1, (2, H, W, 3)).astype(np.float32)
+  with torch.no_grad():
+    t_obs = torch.cat([_nchw(torch, obs[:, 0]), _nchw(torch, obs[:, 1])], 1)
+    want = tnet(t_obs, _nchw(torch, goal)).numpy()
+  np.testing.assert_allclose(_run(model, obs, goal), want, rtol=1e-3, atol=1e-4)
