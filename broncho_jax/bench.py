@@ -12,8 +12,6 @@ from __future__ import annotations
 import tempfile
 import time
 
-import jax
-import numpy as np
 
 
 def builder_rate(scale: float = 0.01) -> float:
@@ -25,29 +23,9 @@ def builder_rate(scale: float = 0.01) -> float:
     return res["instances"] / (time.perf_counter() - t0)
 
 
-def trainer_rate(variant: str = "small", batch: int = 32, steps: int = 6) -> float:
-  import optax
-  from broncho_jax.models import reactive
-  from broncho_jax.train import state as state_lib
-  from broncho_jax.train.tasks.reactive import ReactiveTask
-  from ml_collections import ConfigDict
-  task = ReactiveTask()
-  cfg = ConfigDict({"model": reactive.reactive_config(variant).to_dict()})
-  tx = optax.adamw(1e-4)
-  graphdef, st = state_lib.init_state(task, cfg, tx, seed=0)
-  step = jax.jit(state_lib.make_train_step(task, graphdef, tx))
-  rng = np.random.default_rng(0)
-  batch_ = {"obs": rng.integers(0, 255, (batch, 2, 64, 85, 3), dtype=np.uint8),
-            "goal": rng.integers(0, 255, (batch, 64, 85, 3), dtype=np.uint8),
-            "action": rng.integers(0, 7, batch).astype(np.int32),
-            "acceptable": np.eye(7, dtype=bool)[rng.integers(0, 7, batch)]}
-  st, _ = step(st, batch_)
-  jax.block_until_ready(st.params)
-  t0 = time.perf_counter()
-  for _ in range(steps):
-    st, m = step(st, batch_)
-  jax.block_until_ready(m["loss"])
-  return batch * steps / (time.perf_counter() - t0)
+def trainer_rate(variant: str = "small", batch: int = 32) -> float:
+  from broncho_jax.models import bench_policy
+  return bench_policy.bench_train(variant, batch)
 
 
 def data_benchmark() -> dict:
