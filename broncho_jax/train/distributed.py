@@ -30,6 +30,9 @@ def maybe_initialize(coordinator: str | None = None, num_processes: int | None =
   """Initialises jax.distributed if asked to (arguments) or if a cluster is detected. Returns whether it did."""
   if jax.distributed.is_initialized():
     return True
+  if coordinator is not None or cluster_detected():
+    # CPU processes need a collectives backend for cross-process all-reduce (GPUs/TPUs bring their own).
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
   if coordinator is not None:
     jax.distributed.initialize(coordinator, num_processes, process_id)
     return True
@@ -58,6 +61,22 @@ def replicated(mesh: Mesh) -> NamedSharding:
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:
   return NamedSharding(mesh, P(DATA_AXIS))
+
+
+def replicate(tree, mesh: Mesh):
+  """Every leaf as a global array replicated on every device of the mesh (all processes hold equal values)."""
+  sharding = replicated(mesh)
+  if jax.process_count() == 1:
+    return jax.device_put(tree, sharding)
+
+  def put(x):
+    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+      impl = jax.random.key_impl(x)
+      return jax.random.wrap_key_data(put(jax.random.key_data(x)), impl=impl)
+    host = np.asarray(x)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+  return jax.tree.map(put, tree)
 
 
 def put_batch(batch, mesh: Mesh):

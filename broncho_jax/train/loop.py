@@ -59,7 +59,7 @@ def build(config, task):
   else:
     state = states[0]
   rep = distributed.replicated(mesh)
-  state = jax.device_put(state, rep)
+  state = distributed.replicate(state, mesh)
   train_step = jax.jit(step_fn, out_shardings=(rep, rep))
   eval_step = jax.jit(eval_fn)
   return graphdef, state, train_step, eval_step, mesh, len(specs)

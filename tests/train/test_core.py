@@ -85,3 +85,41 @@ def test_sharded_train_step_equals_single_device(tmp_path):
     outs.append(json.load(open(out)))
   for a, b in zip(*outs):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)
+
+
+MULTI_SCRIPT = r"""
+import os, sys, json
+sys.path.insert(0, os.getcwd())
+import jax, numpy as np
+from broncho_jax.train import loop
+from tests.train.toy_task import ToyTask, toy_config
+# No dropout: each host reads its own shard, so rows sit in another order in the global batch and would
+# draw other dropout masks; everything else (BatchNorm over the global batch, the mean loss) must agree.
+cfg = toy_config(3); cfg.train.eval_every = 0; cfg.train.tensorboard = False; cfg.model.dropout = 0.0
+res = loop.train(cfg, sys.argv[1], ToyTask(), progress=False)
+if jax.process_index() == 0:
+  leaves = [np.asarray(x).tolist() for x in jax.tree.leaves(jax.device_get(res["state"].params))]
+  json.dump(leaves, open(sys.argv[2], "w"))
+"""
+
+
+def test_two_processes_on_loopback_agree_with_one(tmp_path):
+  """jax.distributed with two local processes (gloo) trains the toy config to the same params as one."""
+  import socket
+  script = tmp_path / "run.py"
+  script.write_text(MULTI_SCRIPT)
+  with socket.socket() as s:
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+  base = dict(os.environ, JAX_PLATFORMS="cpu")
+  base.pop("XLA_FLAGS", None)
+  procs = []
+  for pid in range(2):
+    env = dict(base, JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(pid))
+    procs.append(subprocess.Popen([sys.executable, str(script), str(tmp_path / "multi"), str(tmp_path / "m.json")],
+                                  env=env, cwd=os.getcwd()))
+  assert all(p.wait(timeout=300) == 0 for p in procs)
+  subprocess.run([sys.executable, str(script), str(tmp_path / "single"), str(tmp_path / "s.json")], env=base,
+                 cwd=os.getcwd(), check=True, timeout=300)
+  for a, b in zip(json.load(open(tmp_path / "m.json")), json.load(open(tmp_path / "s.json"))):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)

@@ -11,14 +11,14 @@ from flax import nnx
 
 
 class ToyNet(nnx.Module):
-  def __init__(self, rngs: nnx.Rngs, channels: int = 4, classes: int = 3):
+  def __init__(self, rngs: nnx.Rngs, channels: int = 4, classes: int = 3, dropout: float = 0.2):
     self.conv = nnx.Conv(2, channels, (3, 3), rngs=rngs)
     # Depthwise conv: the layer whose weight gradients went wrong on a 2-D mesh (DEVELOPERS.md).
     # No bias before BatchNorm: its true gradient is zero, and Adam would amplify float noise in it into
     # full-size steps that differ between equally valid reduction orders (vmapped vs not).
     self.dw = nnx.Conv(channels, channels, (3, 3), feature_group_count=channels, use_bias=False, rngs=rngs)
     self.bn = nnx.BatchNorm(channels, momentum=0.9, rngs=rngs)
-    self.drop = nnx.Dropout(0.2, rngs=rngs)
+    self.drop = nnx.Dropout(dropout, rngs=rngs)
     self.head = nnx.Linear(channels, classes, rngs=rngs)
 
   def __call__(self, x, train: bool):
@@ -39,7 +39,7 @@ class ToyTask:
   name = "toy"
 
   def build_model(self, config, rngs):
-    return ToyNet(rngs, channels=config.model.channels)
+    return ToyNet(rngs, channels=config.model.channels, dropout=config.model.get('dropout', 0.2))
 
   def loss(self, model, batch, rng, train):
     del rng  # dropout draws from the model's own RNG stream, which lives in the train state
@@ -65,7 +65,7 @@ class ToyTask:
 def toy_config(steps: int = 6) -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.seed = 0
-  c.model = ml_collections.ConfigDict({"channels": 4})
+  c.model = ml_collections.ConfigDict({"channels": 4, "dropout": 0.2})
   c.input = ml_collections.ConfigDict({"batch_size": 8})
   c.opt = ml_collections.ConfigDict({"name": "adamw", "lr": 1e-2, "weight_decay": 1e-4, "warmup_steps": 2,
                                      "schedule": "cosine", "clip_norm": 1.0, "ema_decay": 0.0})
