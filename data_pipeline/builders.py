@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import Any, Iterator
 
 import numpy as np
-import tensorflow_datasets as tfds
 
 from data_pipeline import schema, tfds_io
 
@@ -80,27 +79,11 @@ class ExplorationTriplets(tfds_io.StepDatasetBuilder, skip_registration=True):
   """
   name = "broncho_exploration"
 
-  def _info(self) -> tfds.core.DatasetInfo:
-    return tfds.core.DatasetInfo(builder=self, description=self.__doc__,
-                                 features=schema.tfds_triplet_features(), disable_shuffling=True,
-                                 metadata=tfds.core.MetadataDict())
+  def _features(self):
+    return schema.tfds_triplet_features()
 
-  def _generate_examples(self):
-    cfg = self.builder_config
-    if cfg is None or cfg.episodes_fn is None:
-      raise ValueError(f"{self.name}: this builder needs a StepBuilderConfig with episodes_fn to generate data")
-    table, record = [], 0
-    for episode_id, ep in enumerate(cfg.episodes_fn()):
-      n = 0
-      for rec in triplet_records(ep, episode_id):
-        yield record + n, rec
-        n += 1
-      table.append({"episode_id": episode_id, "start": record, "length": n,
-                    **{k: ep[k] for k in schema.EPISODE_META_FIELDS}})
-      record += n
-    self.info.metadata["episodes"] = table
-    self.info.metadata["schema_version"] = schema.SCHEMA_VERSION
-    self.info.metadata.update(cfg.extra_metadata or {})
+  def _records(self, ep, episode_id):
+    return triplet_records(ep, episode_id)
 
 
 BUILDERS = {"demonstrations": Demonstrations, "exploration": ExplorationTriplets, "benchmark": OfflineBenchmark,

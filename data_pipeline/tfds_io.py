@@ -61,9 +61,16 @@ class StepDatasetBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True
   VERSION = tfds.core.Version(schema.SCHEMA_VERSION)
   RELEASE_NOTES = {schema.SCHEMA_VERSION: "Step schema 1: flat RLDS fields, episode order, episode table."}
 
+  def _features(self):
+    """The record features; a family with another record type (exploration triplets) overrides this."""
+    return schema.tfds_features()
+
+  def _records(self, ep: dict[str, Any], episode_id: int) -> Iterator[dict[str, Any]]:
+    return episode_records(ep, episode_id)
+
   def _info(self) -> tfds.core.DatasetInfo:
     return tfds.core.DatasetInfo(
-        builder=self, description=self.__doc__, features=schema.tfds_features(), disable_shuffling=True,
+        builder=self, description=self.__doc__, features=self._features(), disable_shuffling=True,
         metadata=tfds.core.MetadataDict())
 
   def _split_generators(self, dl_manager):
@@ -77,7 +84,7 @@ class StepDatasetBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True
     table, record = [], 0
     for episode_id, ep in enumerate(cfg.episodes_fn()):
       n = 0
-      for rec in episode_records(ep, episode_id):
+      for rec in self._records(ep, episode_id):
         # Keys are the record index: with shuffling disabled, TFDS writes them in this order.
         yield record + n, rec
         n += 1
