@@ -64,6 +64,9 @@ class GenConfig:
   clean_batch_share: float = 0.25       # batches flown without perturbations
   epsilon: tuple[float, float] = (0.02, 0.08)
   benchmark_epsilon: float = 0.12       # benchmark states are more varied: more of them off the expert path
+  # Chance that a due subgoal switch is executed as a forward step instead (rollouts.rollout_expert): puts
+  # overshoot states, labelled switch, into the data. 0 keeps the generator's original output.
+  miss_switch: float = 0.0
   explore_steps: int = 48
   explore_tilt_deg: float = 20.0
   artifact_hold_steps: int = 6          # mucus/bubbles/blood stay put this many steps, then move
@@ -236,7 +239,8 @@ def _fly_batch(w: World, rng: np.random.Generator, key: jax.Array, cfg: GenConfi
   j_pad = max(cfg.max_subgoals, -(-sub_s.shape[1] // 32) * 32)
   sub_s = np.pad(np.asarray(sub_s), ((0, 0), (0, j_pad - sub_s.shape[1])), mode="edge")  # numpy: no op compile
   rec, _, done = rollouts.rollout_expert(w.scene, paths, sub_s, counts, states, jax.random.split(key, b),
-                                         epsilon, steps=cfg.max_steps, spec=cfg.env.scope, ocfg=cfg.env.oracle)
+                                         epsilon, cfg.miss_switch, steps=cfg.max_steps, spec=cfg.env.scope,
+                                         ocfg=cfg.env.oracle)
   rec, done = jax.device_get(rec), np.asarray(done)
   fields = ("position", "rotation", "action", "executed", "acceptable", "subgoal", "generation", "contact")
   flights = []

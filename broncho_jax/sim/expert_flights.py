@@ -50,7 +50,8 @@ class FlightSet:
 
 def fly_expert(tree: AirwayTree | None = None, targets=airway_gen.DEFAULT_PHANTOM_TARGETS,
                cfg: env_lib.EnvConfig = env_lib.EnvConfig(), start_offsets=None, start_tilts=None,
-               epsilon: float = 0.0, seed: int = 0, plans: list[planner.Plan] | None = None) -> FlightSet:
+               epsilon: float = 0.0, seed: int = 0, plans: list[planner.Plan] | None = None,
+               miss_switch: float = 0.0) -> FlightSet:
   """Plan each target and fly the expert to all of them at once.
 
   Optional per-target start offsets (mm) / tilts (deg), and `epsilon`-perturbed execution seeded by `seed`
@@ -63,7 +64,7 @@ def fly_expert(tree: AirwayTree | None = None, targets=airway_gen.DEFAULT_PHANTO
     plans = [planner.make_plan(tree, scene, t, branches[t], cfg.plan, cfg.scope, cfg.oracle) for t in targets]
   paths, sub_s, counts, states = env_lib.stack_plans(plans, start_offsets, start_tilts)
   keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), 17), len(plans))
-  rec, final, done = rollouts.rollout_expert(scene, paths, sub_s, counts, states, keys, epsilon,
+  rec, final, done = rollouts.rollout_expert(scene, paths, sub_s, counts, states, keys, epsilon, miss_switch,
                                              steps=cfg.max_steps, spec=cfg.scope, ocfg=cfg.oracle)
   rec = {k: np.asarray(v) for k, v in jax.device_get(rec).items()}
   return FlightSet(tree, scene, plans, rec, np.asarray(done), np.asarray(final.position))

@@ -21,19 +21,22 @@ from broncho_jax.sim import kinematics, oracle as oracle_lib
 from broncho_jax.sim.scene import Scene, containing_segment
 
 
-def _expert_episode(scene: Scene, path, subgoal_s, num_subgoals, state, key, *, steps, spec, ocfg, epsilon,
-                    burst):
+def _expert_episode(scene: Scene, path, subgoal_s, num_subgoals, state, key, miss_switch, *, steps, spec, ocfg,
+                    epsilon, burst):
   carry = oracle_lib.initial_carry(path, state.position)
 
   def body(c, t):
     st, oc, j, done, left = c
     out, oc = oracle_lib.expert_decision(path, oc, st.position, st.rotation, subgoal_s[j], ocfg)
-    k_start, k_act = jax.random.split(jax.random.fold_in(key, t))
+    k_start, k_act, k_miss = jax.random.split(jax.random.fold_in(key, t), 3)
     start = (left == 0) & (jax.random.uniform(k_start) < epsilon) & ~out.acceptable[A.Action.SWITCH]
     left = jnp.where(start, burst, left)
     random_motion = jax.random.randint(k_act, (), 0, len(A.MOTION_ACTIONS))
-    perturbed = left > 0
-    executed = jnp.where(perturbed, random_motion, out.action)
+    # A missed switch: the robot goes on past a reached subgoal. The states after it (overshoot, goal now
+    # behind) get the expert's label, switch, which a policy that only ever saw timely switches never learns.
+    missed = (out.action == A.Action.SWITCH) & (jax.random.uniform(k_miss) < miss_switch)
+    perturbed = (left > 0) | missed
+    executed = jnp.where(left > 0, random_motion, jnp.where(missed, A.Action.FORWARD, out.action))
     executed = jnp.where(done, A.Action.SWITCH, executed).astype(jnp.int32)
     st2, info = kinematics.step_scope(scene, st, executed, spec)
     is_switch = executed == A.Action.SWITCH
@@ -52,10 +55,11 @@ def _expert_episode(scene: Scene, path, subgoal_s, num_subgoals, state, key, *, 
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "spec", "ocfg", "burst"))
-def rollout_expert(scene: Scene, paths, subgoal_s, num_subgoals, states, keys=None, epsilon=0.0, *,
-                   steps: int, spec: kinematics.ScopeSpec = kinematics.ScopeSpec(),
+def rollout_expert(scene: Scene, paths, subgoal_s, num_subgoals, states, keys=None, epsilon=0.0, miss_switch=0.0,
+                   *, steps: int, spec: kinematics.ScopeSpec = kinematics.ScopeSpec(),
                    ocfg: oracle_lib.OracleConfig = oracle_lib.OracleConfig(), burst: int = 2):
-  """Batched expert episodes toward B plans (see `env.stack_plans`); `keys` (B,) and `epsilon` perturb them.
+  """Batched expert episodes toward B plans (see `env.stack_plans`); `keys` (B,) and `epsilon` perturb them,
+  `miss_switch` is the chance that a due subgoal switch is replaced by a forward step.
 
   Returns per-step records (each (B, steps, ...)), the final ScopeState and whether the final subgoal was
   switched. `valid` marks steps before the episode ended.
@@ -63,7 +67,8 @@ def rollout_expert(scene: Scene, paths, subgoal_s, num_subgoals, states, keys=No
   b = paths.count.shape[0]
   keys = jax.random.split(jax.random.key(0), b) if keys is None else keys
   fn = functools.partial(_expert_episode, steps=steps, spec=spec, ocfg=ocfg, epsilon=epsilon, burst=burst)
-  return jax.vmap(fn, in_axes=(None, 0, 0, 0, 0, 0))(scene, paths, subgoal_s, num_subgoals, states, keys)
+  return jax.vmap(fn, in_axes=(None, 0, 0, 0, 0, 0, None))(scene, paths, subgoal_s, num_subgoals, states, keys,
+                                                          jnp.float32(miss_switch))
 
 
 # Exploration: mostly bends and forward, some backward; this mix keeps the tip moving about and meeting walls.

@@ -128,3 +128,15 @@ def test_arrow_prompt_marks_the_route_in_red(flights, small_tree):
   assert red.sum() > 10 and not ((views[j][..., 0] > 200) & (views[j][..., 1] < 60)).any()
   big = planner.arrow_prompt(np.repeat(np.repeat(views[j], 4, 0), 4, 1), plan, j, scaled_camera())
   assert big.shape == (256, 340, 3)
+
+
+def test_missed_switches_leave_overshoot_states_labelled_switch(small_tree):
+  f = expert_flights.fly_expert(small_tree, ("RB4",), miss_switch=0.5, seed=1)
+  valid = f.records["valid"][0]
+  label, executed = f.records["action"][0][valid], f.records["executed"][0][valid]
+  missed = (label == Action.SWITCH) & (executed == Action.FORWARD)
+  assert missed.any()
+  # After a missed switch the expert still asks for the switch (it is due, and now overdue).
+  i = int(np.flatnonzero(missed)[0])
+  assert label[i + 1] == Action.SWITCH
+  assert f.summary(env_lib.EnvConfig())["reached"] == 1
