@@ -2,22 +2,32 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+
+# Where results go: the real stdout. While a command runs, stdout is redirected to stderr, so what libraries
+# print (TFDS's "Downloading and preparing ...", progress) never mixes with the JSON a script parses.
+_OUT = sys.stdout
+
+
+def _emit(text: str) -> None:
+  _OUT.write(text + "\n")
+  _OUT.flush()
 
 
 def _print(result: dict, as_json: bool) -> None:
   if as_json:
-    print(json.dumps(result))
+    _emit(json.dumps(result))
   else:
     for k, v in result.items():
-      print(f"{k}: {v}")
+      _emit(f"{k}: {v}")
 
 
 def _cmd_demo(args) -> int:
   from broncho_jax import demo
   summary = demo.run_demo(args.out, target=args.target)
-  print(json.dumps(summary, indent=2))
+  _emit(json.dumps(summary, indent=2))
   return 0
 
 
@@ -39,7 +49,7 @@ def _cmd_sim(args) -> int:
       tree.save_json(args.out)
     else:
       mesh_io.export_tree_mesh(tree, args.out)
-    print(json.dumps({"branches": len(tree), "max_generation": tree.max_generation(), "out": args.out}))
+    _emit(json.dumps({"branches": len(tree), "max_generation": tree.max_generation(), "out": args.out}))
   return 0
 
 
@@ -55,20 +65,20 @@ def _cmd_bench(args) -> int:
     result = bench.data_benchmark()
   else:
     raise SystemExit(f"unknown benchmark {args.what!r}")
-  print(json.dumps(result))
+  _emit(json.dumps(result))
   return 0
 
 
 def _cmd_data(args) -> int:
   if args.data_cmd == "list":
     from data_pipeline import corpus
-    print(json.dumps({"scale": args.scale, "budgets": corpus.corpus_budgets(args.scale),
+    _emit(json.dumps({"scale": args.scale, "budgets": corpus.corpus_budgets(args.scale),
                       "datasets": {n: s.description for n, s in corpus.DATASETS.items()}}))
     return 0
   from data_pipeline import build
   result = build.build(args.dataset, args.scale, args.data_dir, seed=args.seed, source=args.source,
                        progress=not args.no_progress, keep_shards=args.keep_shards)
-  print(json.dumps(result))
+  _emit(json.dumps(result))
   return 0
 
 
@@ -77,7 +87,7 @@ def _cmd_train(args) -> int:
   from broncho_jax.train import loop, tasks
   config = configs.apply_overrides(configs.load_config(args.config), args.overrides)
   result = loop.train(config, args.workdir, tasks.get_task(config.task), progress=not args.no_progress)
-  print(json.dumps({"step": result["step"], "workdir": args.workdir, **result["metrics"]}))
+  _emit(json.dumps({"step": result["step"], "workdir": args.workdir, **result["metrics"]}))
   return 0
 
 
@@ -139,7 +149,10 @@ def main(argv=None) -> int:
   rest = [u for u in unknown if not u.startswith("--config.")]
   if rest or (args.overrides and args.cmd != "train"):
     parser.error(f"unrecognized arguments: {' '.join(rest or args.overrides)}")
-  return args.fn(args)
+  global _OUT
+  _OUT = sys.stdout
+  with contextlib.redirect_stdout(sys.stderr):
+    return args.fn(args)
 
 
 if __name__ == "__main__":
