@@ -17,10 +17,10 @@ Padding: efficientnet_pytorch pads statically for 224x224, so `vint_config_from_
 instead of SAME's 2x3). GNM's torchvision MobileNetV2 pads symmetrically, which ours always does.
 
 A released ViNT checkpoint pickles the whole torch module (`torch.load(p)["model"]`), which needs their package
-to unpickle. Convert it once where `vint_train` imports:
-  sd = torch.load("vint.pth", weights_only=False)["model"].state_dict()
-  numpy.savez("vint.npz", **{k: v.numpy() for k, v in sd.items()})
-then `load_state_dict("vint.npz")` here needs no torch at all.
+to unpickle and is not loaded here (only restricted, tensors-only unpickling is). If you trust the file,
+convert it once in your own session where `vint_train` imports: load it with torch, take
+`ckpt["model"].state_dict()`, and write it with `numpy.savez("vint.npz", **{k: v.numpy() ...})`; then
+`load_state_dict("vint.npz")` here needs no torch at all.
 """
 from __future__ import annotations
 
@@ -66,7 +66,13 @@ def load_state_dict(path: str) -> dict[str, np.ndarray]:
     with np.load(path) as data:
       return {k: data[k] for k in data.files}
   import torch  # optional: only for .pt/.pth files
-  ckpt = torch.load(path, map_location="cpu", weights_only=False)
+  try:
+    # weights_only: torch's restricted unpickler (tensors and plain containers), never arbitrary objects.
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)  # restricted unpickler
+  except Exception as e:  # noqa: BLE001 - any refusal means the file holds more than tensors
+    raise ValueError(f"{path}: not a plain state_dict (it pickles Python objects, e.g. a whole module); "
+                     f"convert it once with the trusted code that wrote it, as this module's docstring shows, "
+                     f"and load the .npz") from e
   if isinstance(ckpt, Mapping) and "model" in ckpt:
     ckpt = ckpt["model"]
   if hasattr(ckpt, "state_dict"):
