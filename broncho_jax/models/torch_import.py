@@ -16,7 +16,7 @@ Padding: efficientnet_pytorch pads statically for 224x224, so `vint_config_from_
 `padding_size=(224, 224)`; with it our forward equals theirs at any input size (at 64x85 the final map is 2x2
 instead of SAME's 2x3). GNM's torchvision MobileNetV2 pads symmetrically, which ours always does.
 
-A released ViNT checkpoint pickles the whole torch module (`torch.load(p)["model"]`), which needs their package
+A released ViNT checkpoint pickles the whole torch module (under the key "model"), which needs their package
 to unpickle and is not loaded here (only restricted, tensors-only unpickling is). If you trust the file,
 convert it once in your own session where `vint_train` imports: load it with torch, take
 `ckpt["model"].state_dict()`, and write it with `numpy.savez("vint.npz", **{k: v.numpy() ...})`; then
