@@ -40,29 +40,38 @@ EPISODE_STEP_FIELDS: dict[str, tuple[tuple[int, ...], Any]] = {
 EPISODE_META_FIELDS = ("domain", "tree_id", "target", "trajectory_id", "source")
 
 
-def tfds_features():
-  """The TFDS FeaturesDict of one step record (imported lazily: the runtime never needs tfds)."""
-  import tensorflow_datasets as tfds
+def _record_features(tfds, specific: dict):
+  """A FeaturesDict of `specific` (tuples name nested image/pose groups) plus the fields every record family
+  shares (label, acceptable set, flags, ids, metadata)."""
+  def group(names):  # a nested dict of PNG images ("image", "goal") and 7-d poses ("pose")
+    return tfds.features.FeaturesDict({
+        n: tfds.features.Tensor(shape=(7,), dtype=np.float32) if n == "pose"
+        else tfds.features.Image(shape=IMAGE_SHAPE, encoding_format="png") for n in names})
+
   feats = {
-      "observation": tfds.features.FeaturesDict({
-          "image": tfds.features.Image(shape=IMAGE_SHAPE, encoding_format="png"),
-          "goal": tfds.features.Image(shape=IMAGE_SHAPE, encoding_format="png"),
-          "pose": tfds.features.Tensor(shape=(7,), dtype=np.float32),
-      }),
+      **{k: group(v) if isinstance(v, tuple) else v for k, v in specific.items()},
       "action": tfds.features.Scalar(dtype=np.int64),
-      "executed_action": tfds.features.Scalar(dtype=np.int64),
       "acceptable": tfds.features.Tensor(shape=(NUM_ACTIONS,), dtype=np.bool_),
+      "contact": tfds.features.Scalar(dtype=np.bool_),
+      "generation": tfds.features.Scalar(dtype=np.int64),
       "is_first": tfds.features.Scalar(dtype=np.bool_),
       "is_last": tfds.features.Scalar(dtype=np.bool_),
-      "generation": tfds.features.Scalar(dtype=np.int64),
-      "subgoal_index": tfds.features.Scalar(dtype=np.int64),
-      "contact": tfds.features.Scalar(dtype=np.bool_),
       "episode_id": tfds.features.Scalar(dtype=np.int64),
       "step_index": tfds.features.Scalar(dtype=np.int64),
   }
   for name in EPISODE_META_FIELDS:
     feats[name] = tfds.features.Text()
   return tfds.features.FeaturesDict(feats)
+
+
+def tfds_features():
+  """The TFDS FeaturesDict of one step record (imported lazily: the runtime never needs tfds)."""
+  import tensorflow_datasets as tfds
+  return _record_features(tfds, {
+      "observation": ("image", "goal", "pose"),
+      "executed_action": tfds.features.Scalar(dtype=np.int64),
+      "subgoal_index": tfds.features.Scalar(dtype=np.int64),
+  })
 
 
 def validate_episode(ep: dict[str, Any], where: str = "episode") -> int:
@@ -128,24 +137,8 @@ TRIPLET_STEP_FIELDS: dict[str, tuple[tuple[int, ...], Any]] = {
 def tfds_triplet_features():
   """The TFDS FeaturesDict of one exploration-triplet record."""
   import tensorflow_datasets as tfds
-  image = lambda: tfds.features.Image(shape=IMAGE_SHAPE, encoding_format="png")  # noqa: E731
-  pose = lambda: tfds.features.Tensor(shape=(7,), dtype=np.float32)  # noqa: E731
-  feats = {
-      "pre": tfds.features.FeaturesDict({"image": image(), "pose": pose()}),
-      "post": tfds.features.FeaturesDict({"image": image(), "pose": pose()}),
-      "action": tfds.features.Scalar(dtype=np.int64),
-      "acceptable": tfds.features.Tensor(shape=(NUM_ACTIONS,), dtype=np.bool_),
-      "contact": tfds.features.Scalar(dtype=np.bool_),
-      "limited": tfds.features.Scalar(dtype=np.bool_),
-      "generation": tfds.features.Scalar(dtype=np.int64),
-      "is_first": tfds.features.Scalar(dtype=np.bool_),
-      "is_last": tfds.features.Scalar(dtype=np.bool_),
-      "episode_id": tfds.features.Scalar(dtype=np.int64),
-      "step_index": tfds.features.Scalar(dtype=np.int64),
-  }
-  for name in EPISODE_META_FIELDS:
-    feats[name] = tfds.features.Text()
-  return tfds.features.FeaturesDict(feats)
+  return _record_features(tfds, {"pre": ("image", "pose"), "post": ("image", "pose"),
+                                 "limited": tfds.features.Scalar(dtype=np.bool_)})
 
 
 def check_acceptable_sets(acceptable, where: str) -> None:

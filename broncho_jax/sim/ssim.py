@@ -133,28 +133,27 @@ def _crop_mean(s_HxWxC: jax.Array, win_size: int) -> jax.Array:
   return jnp.mean(s_HxWxC[pad:h - pad, pad:w - pad])
 
 
-@functools.partial(jax.jit, static_argnames=("sigma", "win_size"))
-def ssim_map(a: jax.Array, b: jax.Array, *, data_range: float = 1.0, sigma: float = 1.5,
-             win_size: int = 11) -> jax.Array:
-  """The local SSIM map (skimage's `full=True` S, uncropped), same shape as the inputs."""
+def _map_hwc(a, b, data_range, sigma: float, win_size: int) -> jax.Array:
+  """The SSIM map of two images as HxWxC, after the shape checks both public functions need."""
   if a.shape != b.shape:
     raise ValueError(f"images differ in shape: {a.shape} vs {b.shape}")
   a3, b3 = _as_hwc(a), _as_hwc(b)
   _check_size(a3.shape, win_size)
-  s = _ssim_map_from_moments(_moments(a3, sigma), _moments(b3, sigma), data_range, sigma)
-  return s.reshape(a.shape)
+  return _ssim_map_from_moments(_moments(a3, sigma), _moments(b3, sigma), data_range, sigma)
+
+
+@functools.partial(jax.jit, static_argnames=("sigma", "win_size"))
+def ssim_map(a: jax.Array, b: jax.Array, *, data_range: float = 1.0, sigma: float = 1.5,
+             win_size: int = 11) -> jax.Array:
+  """The local SSIM map (skimage's `full=True` S, uncropped), same shape as the inputs."""
+  return _map_hwc(a, b, data_range, sigma, win_size).reshape(a.shape)
 
 
 @functools.partial(jax.jit, static_argnames=("sigma", "win_size"))
 def ssim(a: jax.Array, b: jax.Array, *, data_range: float = 1.0, sigma: float = 1.5,
          win_size: int = 11) -> jax.Array:
   """Mean SSIM of two HxWxC (or HxW) float images, a float32 scalar (1.0 for identical images)."""
-  if a.shape != b.shape:
-    raise ValueError(f"images differ in shape: {a.shape} vs {b.shape}")
-  a3, b3 = _as_hwc(a), _as_hwc(b)
-  _check_size(a3.shape, win_size)
-  s = _ssim_map_from_moments(_moments(a3, sigma), _moments(b3, sigma), data_range, sigma)
-  return _crop_mean(s, win_size)
+  return _crop_mean(_map_hwc(a, b, data_range, sigma, win_size), win_size)
 
 
 @functools.partial(jax.jit, static_argnames=("sigma", "win_size"))
