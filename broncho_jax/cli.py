@@ -91,6 +91,12 @@ def _cmd_train(args) -> int:
   return 0
 
 
+def _cmd_sweep(args) -> int:
+  from broncho_jax import launch_sweep
+  _emit(json.dumps(launch_sweep.run_from_args(args)))
+  return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="broncho", description=__doc__)
   sub = p.add_subparsers(dest="cmd", required=True)
@@ -133,6 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
                                                       "(resumes automatically if it holds one)")
   train.add_argument("--no-progress", action="store_true")
   train.set_defaults(fn=_cmd_train)
+
+  sweep = sub.add_parser("sweep", help="expand an experiment's sweep() into runs (local, SLURM array, k8s JobSets)")
+  from broncho_jax import launch_sweep  # argparse only; the sweep logic loads lazily
+  launch_sweep.add_arguments(sweep)
+  sweep.set_defaults(fn=_cmd_sweep)
 
   bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
   bench.add_argument("what", choices=("render", "policy", "data"))
