@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from data_pipeline import builders, corpus, generate, recorded, schema, tfds_io
 
-GENERATOR_VERSION = "1"   # bump when generation changes what a shard of the same plan contains
+GENERATOR_VERSION = "2"   # bump when generation changes what a shard of the same plan contains (2: keyframe subgoals)
 _DEDUP_FIELDS = ("observation/goal",)  # consecutive steps share their subgoal's view: store each view once
 
 

@@ -44,11 +44,17 @@ class DatasetSpec:
   domain: str
   paper_instances: int | None   # instances at scale 1 (None: user data, as recorded)
   description: str
+  shard_instances: int | None = None  # instances per generation shard (None: SHARD_INSTANCES); each shard of a
+                                      # multi-tree dataset flies its own tree
 
 
 DATASETS: dict[str, DatasetSpec] = {s.name: s for s in (
     DatasetSpec("demos_phantom", "demonstrations", "phantom", "phantom", PAPER_INSTANCES["phantom_manual"],
                 "expert demonstrations in the phantom toward virtual subgoals"),
+    DatasetSpec("demos_phantoms", "demonstrations", "phantoms", "phantom", PAPER_INSTANCES["phantom_manual"],
+                "ours: expert demonstrations in a family of training phantoms (human trees 1, 2, ...; one tree per "
+                "256-instance shard), so an agent can generalise to the held-out phantom's anatomy",
+                shard_instances=256),
     DatasetSpec("explore_phantom", "exploration", "phantom", "phantom", PAPER_INSTANCES["phantom_synthetic"],
                 "random exploration triplets in the phantom (source of the CycleGAN synthetic instances)"),
     DatasetSpec("realgoal_phantom", "demonstrations", "realgoal", "phantom", PAPER_INSTANCES["phantom_realgoal"],
@@ -112,12 +118,15 @@ def shard_seed(seed: int, name: str, index: int) -> int:
 def shard_plan(name: str, scale: float, seed: int = 0, shard_instances: int = SHARD_INSTANCES) -> list[Shard]:
   """The shards that generate dataset `name` at `scale`: budgets summing to `instances(name, scale)`."""
   s, total = spec(name), instances(name, scale)
+  shard_instances = s.shard_instances or shard_instances
   if shard_instances < 1:
     raise ValueError(f"shard_instances must be >= 1, got {shard_instances}")
   shards = []
   for i, start in enumerate(range(0, total, shard_instances)):
     if s.family == "benchmark":
       tree = generate.eval_tree_seed(s.config, i)
+    elif s.config == "phantoms":
+      tree = generate.phantom_family_seed(i)
     else:
       tree = generate.training_tree_seed(s.domain, i)
     shards.append(Shard(i, min(shard_instances, total - start), shard_seed(seed, name, i), tree))

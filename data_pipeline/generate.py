@@ -76,12 +76,19 @@ class GenConfig:
 
 
 def training_tree_seed(domain: str, shard_index: int) -> int:
+  """The tree a training shard flies in (the phantom domain: always the one phantom, seed 0)."""
   if domain == "phantom":
     return airway_gen.DEFAULT_PHANTOM_SEED
   seed = _TRAIN_TREE_BASE[domain] + shard_index
   if seed in EVAL_TREE_SEEDS[domain] or seed == airway_gen.HELDOUT_PHANTOM_SEED:
     raise ValueError(f"tree seed {seed} is reserved for {domain} evaluation")
   return seed
+
+
+def phantom_family_seed(shard_index: int) -> int:
+  """Training phantoms of `demos_phantoms`: human trees 1, 2, ... (seed 0 is the phantom itself, 1000 held out)."""
+  seed = 1 + shard_index
+  return seed + 1 if seed >= airway_gen.HELDOUT_PHANTOM_SEED else seed
 
 
 def eval_tree_seed(benchmark: str, shard_index: int) -> int:

@@ -1,9 +1,13 @@
 """Preoperative planning: centerline path to a target, virtual subgoals, action priors and the arrow prompt.
 
 As in the paper's pipeline (centerline from the trachea to the target, virtual views rendered along it),
-with one choice of ours: subgoal poses are found by flying the expert oracle on the clean geometry along the
-centerline, so every subgoal is reachable with the robot's own discrete actions and neighbouring subgoals
-differ by a few actions. The preop action prior of each subgoal transition is the relative pose of the two
+with two choices of ours: subgoal poses are found by flying the expert oracle on the clean geometry along the
+centerline, so every subgoal is reachable with the robot's own discrete actions; and subgoals are keyframes of
+that flight, placed where the virtual view has changed enough from the previous subgoal's (SSIM below
+`keyframe_ssim`). Evenly spaced subgoals were indistinguishable in the long, straight trachea (consecutive
+views 8 mm apart had SSIM 1.00 there): a policy cannot learn when to switch between identical goal images,
+and a trained agent that never switched stalled in the trachea. Keyframes put few subgoals where nothing
+changes and dense ones around bifurcations, where the view changes within millimetres. The preop action prior of each subgoal transition is the relative pose of the two
 virtual frames mapped to one of the six motion actions (the paper's rule), not the actions the flight used.
 """
 from __future__ import annotations
@@ -29,7 +33,11 @@ class PlanConfig:
   spacing_mm: float = 0.5          # centerline resampling
   start_mm: float = 15.0           # start this far down the trachea
   end_margin_mm: float = 1.0       # stop this short of the terminal branch's end
-  subgoal_spacing_mm: float = 6.0  # arc length between virtual subgoals
+  subgoal_spacing_mm: float = 6.0  # minimum arc length between virtual subgoals
+  keyframe_ssim: float = 0.7       # next subgoal where the view's SSIM to the last one drops below this (0: off,
+                                   # evenly spaced by subgoal_spacing_mm)
+  max_subgoal_spacing_mm: float = 0.0   # > 0: also a subgoal after this much arc length (0: never forced; a
+                                        # forced subgoal that looks like the last one is a switch no one can see)
   max_flight_steps: int = 1200
 
 
@@ -117,6 +125,46 @@ def relative_pose_action(pos_a, rot_a, pos_b, rot_b, min_translation_mm: float =
   return int(A.Action.FORWARD)
 
 
+def _subgoal_indices(scene: Scene, positions, rotations, s, acts, pos0, rot0, cfg: PlanConfig) -> np.ndarray:
+  """Flight steps that become subgoals, chosen among settled, aligned poses of the planning flight.
+
+  Keyframes: walking the flight, a candidate becomes the next subgoal when it is at least
+  `subgoal_spacing_mm` past the last one and its virtual view's SSIM to the last subgoal's (the start view for
+  the first) is below `keyframe_ssim` (or `max_subgoal_spacing_mm` > 0 has passed). The final pose always ends
+  the list.
+  """
+  n = len(s)
+  # A candidate is a pose between two forward steps: settled after one, and aligned with the path (the
+  # flight's oracle chose forward again, so its heading error was inside the dead band) -- a pose where the
+  # expert would switch. Poses mid-turn at a bifurcation change the view most but are not switch poses.
+  cand = np.asarray([i for i in range(1, n - 1) if acts[i - 1] == A.Action.FORWARD and acts[i] == A.Action.FORWARD],
+                    np.int64)
+  idx, last_s = [], 0.0
+  if cfg.keyframe_ssim > 0 and cand.size:
+    from broncho_jax.sim import appearance, render  # local: planning-only rendering
+    from broncho_jax.sim.ssim import ssim_matrix
+    pos = np.concatenate([np.asarray(pos0)[None], positions[cand]]).astype(np.float32)
+    rot = np.concatenate([np.asarray(rot0)[None], rotations[cand]]).astype(np.float32)
+    keys = jax.random.split(jax.random.key(0), len(pos))
+    views, _ = render.render_frames(scene, jnp.asarray(pos), jnp.asarray(rot), appearance.virtual_appearance(),
+                                    keys, style="virtual")
+    sim = np.asarray(ssim_matrix(views, views))     # (C+1, C+1); row/col 0 is the start view
+    last = 0
+    for k, i in enumerate(cand, start=1):
+      gap = s[i] - last_s
+      if gap >= cfg.subgoal_spacing_mm and (sim[k, last] < cfg.keyframe_ssim or 0 < cfg.max_subgoal_spacing_mm <= gap):
+        idx.append(int(i))
+        last, last_s = k, s[i]
+  else:
+    for i in cand:
+      if s[i] - last_s >= cfg.subgoal_spacing_mm:
+        idx.append(int(i))
+        last_s = s[i]
+  if not idx or idx[-1] != n - 1:
+    idx.append(n - 1)
+  return np.asarray(idx)
+
+
 def make_plan(tree: AirwayTree, scene: Scene, target: str, terminal_branch: int, cfg: PlanConfig = PlanConfig(),
               spec: kinematics.ScopeSpec = kinematics.ScopeSpec(),
               ocfg: oracle_lib.OracleConfig = oracle_lib.OracleConfig()) -> Plan:
@@ -128,16 +176,7 @@ def make_plan(tree: AirwayTree, scene: Scene, target: str, terminal_branch: int,
   if not done.any():
     raise RuntimeError(f"planning flight to {target} did not reach the path end in {cfg.max_flight_steps} steps "
                        f"(stopped at s={s[-1]:.1f} of {float(path.s[int(path.count) - 1]):.1f} mm)")
-  # Subgoal = the first pose at or past each multiple of the spacing, after a bend-free step (so the view is
-  # settled), plus the final pose. Poses are those the oracle reached, hence reachable by the robot.
-  idx, next_s = [], cfg.subgoal_spacing_mm
-  for i in range(1, n):
-    if s[i] >= next_s and acts[i - 1] == A.Action.FORWARD:
-      idx.append(i)
-      next_s = s[i] + cfg.subgoal_spacing_mm
-  if not idx or idx[-1] != n - 1:
-    idx.append(n - 1)
-  idx = np.asarray(idx)
+  idx = _subgoal_indices(scene, positions[:n], rotations[:n], s[:n], acts[:n], pos0, rot0, cfg)
   sub_pos, sub_rot = positions[idx], rotations[idx]
   priors, prev_p, prev_r = [], pos0, rot0
   for p, r in zip(sub_pos, sub_rot):

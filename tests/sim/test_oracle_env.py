@@ -65,11 +65,34 @@ def test_switch_acceptable_exactly_at_a_subgoal(flights):
   assert bool(out.acceptable[Action.SWITCH]) and int(out.action) == Action.SWITCH
 
 
+def test_subgoals_are_visually_distinct_keyframes(small_tree, flights):
+  """Consecutive subgoal views differ (scikit-image SSIM below the keyframe threshold), unlike even spacing."""
+  from skimage.metrics import structural_similarity
+  env = env_lib.BronchoEnv(small_tree)
+  cfg = planner.PlanConfig()
+  for p in flights.plans:
+    views = env.subgoal_views(p.target).astype(np.float64) / 255.0
+    sims = [structural_similarity(a, b, channel_axis=-1, data_range=1.0, gaussian_weights=True, sigma=1.5,
+                                  use_sample_covariance=False) for a, b in zip(views[:-2], views[1:-1])]
+    assert max(sims) < cfg.keyframe_ssim + 0.02, (p.target, np.round(sims, 3))  # the final pose is exempt
+    assert np.diff(p.subgoal_s).min() >= cfg.subgoal_spacing_mm - 1e-3
+  # Evenly spaced subgoals along the same flight include near-identical trachea views.
+  even = planner.make_plan(small_tree, env.scene, "RB1", flights.plans[0].terminal_branch,
+                           planner.PlanConfig(keyframe_ssim=0.0))
+  assert even.num_subgoals > flights.plans[0].num_subgoals
+  ev = env_lib.BronchoEnv(small_tree, env_lib.EnvConfig(plan=planner.PlanConfig(keyframe_ssim=0.0)))
+  views = ev.subgoal_views("RB1").astype(np.float64) / 255.0
+  assert structural_similarity(views[0], views[1], channel_axis=-1, data_range=1.0, gaussian_weights=True,
+                               sigma=1.5, use_sample_covariance=False) > 0.9
+
+
 def test_preop_priors_are_motion_actions(flights):
   for p in flights.plans:
     assert p.preop_actions.shape == (p.num_subgoals,)
     assert set(np.unique(p.preop_actions)) <= {int(a) for a in Action if a != Action.SWITCH}
-    assert (p.preop_actions == Action.FORWARD).mean() > 0.3
+    assert p.preop_actions[0] == Action.FORWARD  # the first keyframe lies straight down the trachea
+    # Keyframes sit where the view changes, mostly across turns: the priors mix forwards and bends.
+    assert 0.15 < (p.preop_actions == Action.FORWARD).mean() < 0.9
 
 
 def test_env_reset_step_and_agreement_with_batched_rollout(small_tree, flights):
