@@ -17,7 +17,11 @@ from broncho_jax.actions import NUM_ACTIONS
 from broncho_jax.sim import env as env_lib
 from broncho_jax.sim.tree import AirwayTree
 
-# policy(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8, active (B,) bool) -> actions (B,) int.
+# policy(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8, active (B,) bool) -> actions (B,) int, or
+# (actions, hold (B,) bool) where held rows execute nothing this cycle (the paper's "no action", or waiting for
+# the LLM). A policy with a `bind(env)` method is given the batched environment before the first step (the
+# hierarchical controller reads plans, subgoal indices and poses from it), and a `trial_extras(i)` method
+# adds per-trial fields (decision sources, compute and LLM waiting time) to the results.
 Policy = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -33,6 +37,7 @@ class TrialResult:
   expert_endpoint: np.ndarray
   frames: np.ndarray | None = None     # (T, H, W, 3) uint8 real frames seen, if kept
   action_log: np.ndarray | None = None
+  extras: dict = dataclasses.field(default_factory=dict)
 
 
 def _route(tree: AirwayTree, plan) -> set[int]:
@@ -61,20 +66,25 @@ def run_trials(tree: AirwayTree, targets: list[str], policy: Policy, *, history:
   endpoints = np.asarray(obs["position"], np.float64).copy()
   frames = [[obs["image"][i]] for i in range(b)] if keep_frames else None
   logs = [[] for _ in range(b)]
+  if hasattr(policy, "bind"):
+    policy.bind(env)
   for _ in range(max_steps):
     if not active.any():
       break
-    actions = np.asarray(policy(hist, obs["goal"], active), np.int64)
+    out = policy(hist, obs["goal"], active)
+    actions, hold = out if isinstance(out, tuple) else (out, np.zeros(b, bool))
+    actions, hold = np.asarray(actions, np.int64), np.asarray(hold, bool)
     if actions.shape != (b,) or actions.min() < 0 or actions.max() >= NUM_ACTIONS:
       raise ValueError(f"policy returned {actions!r}; expected {b} actions in 0..{NUM_ACTIONS - 1}")
     actions = np.where(active, actions, 6)  # finished scopes only "switch" (no motion) while others fly
-    obs, info = env.step(actions)
-    counts += active
+    obs, info = env.step(actions, hold)
+    counts += active & ~hold
     hist = np.concatenate([hist[:, 1:], obs["image"][:, None]], axis=1)
     for i in range(b):
       if not active[i]:
         continue
-      logs[i].append(int(actions[i]))
+      if not hold[i]:
+        logs[i].append(int(actions[i]))
       if keep_frames:
         frames[i].append(obs["image"][i])
       pos = np.asarray(obs["position"][i], np.float64)
@@ -95,7 +105,8 @@ def run_trials(tree: AirwayTree, targets: list[str], policy: Policy, *, history:
         target=t, success=bool(reached), wrong_branch=bool(wrong[i]), max_generation=int(max_gen[i]),
         terminal_generation=int(tree.branches[p.terminal_branch].generation), actions=int(counts[i]),
         endpoint=endpoints[i], expert_endpoint=np.asarray(p.subgoal_positions[-1], np.float64),
-        frames=np.stack(frames[i]) if keep_frames else None, action_log=np.asarray(logs[i], np.int32)))
+        frames=np.stack(frames[i]) if keep_frames else None, action_log=np.asarray(logs[i], np.int32),
+        extras=policy.trial_extras(i) if hasattr(policy, "trial_extras") else {}))
   return results
 
 

@@ -42,21 +42,54 @@ def load_run(workdir: str, use_ema: bool = True):
   return config, task, model
 
 
-def trained_policy(workdir: str, topk: int = 0):
-  """Batched greedy policy of a trained reactive/GNM run."""
+def trained_logits(workdir: str):
+  """Batched logits `fn(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8) -> (B, 7)` of a trained run."""
   _, task, model = load_run(workdir)
   graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
   @jax.jit
-  def act(params, rest, obs, goal):
+  def logits(params, rest, obs, goal):
     m = nnx.merge(graphdef, params, rest)
-    return jnp.argmax(task.logits(m, {"obs": obs, "goal": goal}), -1)
+    return task.logits(m, {"obs": obs, "goal": goal})
+
+  return lambda obs, goal: np.asarray(logits(params, rest, jnp.asarray(obs), jnp.asarray(goal)))
+
+
+def trained_policy(workdir: str):
+  """Batched greedy policy of a trained reactive/GNM run."""
+  logits = trained_logits(workdir)
 
   def policy(obs, goal, active):
     del active
-    return np.asarray(act(params, rest, jnp.asarray(obs), jnp.asarray(goal)))
+    return np.argmax(logits(obs, goal), -1)
 
   return policy
+
+
+def oracle_policy():
+  """The expert oracle as a closed-loop method (the paper's human-expert reference): a `run_trials` policy
+  that reads each scope's pose from the bound environment and acts as the expert would."""
+  return _OraclePolicy()
+
+
+class _OraclePolicy:
+  def bind(self, env) -> None:
+    from broncho_jax.sim import oracle as oracle_lib
+    self.env = env
+    self.carries = [oracle_lib.initial_carry(p.path, jnp.asarray(env.states.position[i]))
+                    for i, p in enumerate(env.plans)]
+
+  def __call__(self, obs, goal, active):
+    from broncho_jax.sim import env as env_lib
+    out = np.full(len(active), 6)
+    sub = np.asarray(self.env.subgoal)
+    for i in np.flatnonzero(active):
+      plan = self.env.plans[i]
+      dec, self.carries[i] = env_lib._expert_jit(plan.path, self.carries[i], self.env.states.position[i],
+                                                 self.env.states.rotation[i], jnp.float32(plan.subgoal_s[sub[i]]),
+                                                 self.env.cfg.oracle)
+      out[i] = int(dec.action)
+    return out
 
 
 def random_policy(seed: int = 0):

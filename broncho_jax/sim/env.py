@@ -170,11 +170,14 @@ def stack_plans(plans: list[planner.Plan], offsets=None, tilts=None):
 
 
 @functools.partial(jax.jit, static_argnames=("spec", "cfg"))
-def _batched_step(scene, states, subgoal, num_subgoals, done, actions, params, keys, scales, center, *, spec, cfg):
-  """Kinematics + subgoal bookkeeping + real-style frames for B scopes in one call."""
+def _batched_step(scene, states, subgoal, num_subgoals, done, actions, hold, params, keys, scales, center, *, spec,
+                  cfg):
+  """Kinematics + subgoal bookkeeping + real-style frames for B scopes in one call; `hold` rows do not move."""
   actions = jnp.where(done, A.Action.SWITCH, actions)
-  states, info = jax.vmap(kinematics.step_scope, in_axes=(None, 0, 0, None))(scene, states, actions, spec)
-  switched = (actions == A.Action.SWITCH) & ~done
+  moved, info = jax.vmap(kinematics.step_scope, in_axes=(None, 0, 0, None))(scene, states, actions, spec)
+  states = jax.tree.map(lambda old, new: jnp.where(hold.reshape((-1,) + (1,) * (new.ndim - 1)), old, new),
+                        states, moved)
+  switched = (actions == A.Action.SWITCH) & ~done & ~hold
   last = subgoal >= num_subgoals - 1
   new_done = done | (switched & last)
   subgoal = jnp.where(switched & ~last, subgoal + 1, subgoal)
@@ -217,8 +220,11 @@ class BatchedEnv:
                                      cfg=self.cfg.render, style="real")
     return np.asarray(render.to_uint8(images))
 
-  def step(self, actions) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+  def step(self, actions, hold=None) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """One action per scope; rows where `hold` is True execute nothing (the paper's "no action", or a robot
+    waiting for the LLM) and only capture a new frame."""
     actions = np.asarray(actions)
+    hold = np.zeros(len(self.plans), bool) if hold is None else np.asarray(hold, bool)
     if actions.shape != (len(self.plans),) or actions.min() < 0 or actions.max() >= A.NUM_ACTIONS:
       raise ValueError(f"actions must be {len(self.plans)} ints in 0..{A.NUM_ACTIONS - 1}, got {actions!r}")
     self.t += 1
@@ -226,7 +232,8 @@ class BatchedEnv:
     scales = jnp.full(len(self.plans), self.single.breath_scale(self.t), jnp.float32)
     self.states, self.subgoal, self.done, info, images = _batched_step(
         self.single.scene, self.states, self.subgoal, self.num_subgoals, self.done, jnp.asarray(actions, jnp.int32),
-        self.single.appearance, keys, scales, self.single.carina, spec=self.cfg.scope, cfg=self.cfg.render)
+        jnp.asarray(hold), self.single.appearance, keys, scales, self.single.carina, spec=self.cfg.scope,
+        cfg=self.cfg.render)
     return self._observe(np.asarray(images)), {"contact": np.asarray(info.contact), "done": np.asarray(self.done)}
 
   def _observe(self, images: np.ndarray) -> dict[str, np.ndarray]:

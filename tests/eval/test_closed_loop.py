@@ -21,3 +21,47 @@ def test_random_policy_runs_and_keeps_frames(small_tree):
   assert r.actions <= 25 and r.frames.shape[0] == r.actions + 1
   assert r.frames.dtype == np.uint8 and r.frames.shape[1:] == (64, 85, 3)
   assert r.max_generation >= 0 and r.terminal_generation >= 3
+
+
+def test_held_rows_do_not_move_and_do_not_count(small_tree):
+  """A policy that holds every other cycle: held cycles move nothing and are not actions."""
+  calls = {"n": 0}
+
+  def policy(o, g, a):
+    calls["n"] += 1
+    return np.full(len(o), Action.FORWARD), np.full(len(o), calls["n"] % 2 == 0)
+
+  (r,) = closed_loop.run_trials(small_tree, ["RB4"], policy, max_steps=10, keep_frames=True)
+  assert r.actions == 5 and len(r.action_log) == 5
+  start = closed_loop.env_lib.BatchedEnv(small_tree).reset(["RB4"])["position"][0]
+  moved = np.linalg.norm(r.endpoint - start)
+  assert 5 * 2.0 - 1.0 < moved <= 5 * 2.0 + 1e-3  # five 2 mm forwards, not ten
+
+
+def test_oracle_policy_reaches_its_target(small_tree):
+  (r,) = closed_loop.run_trials(small_tree, ["RB4"], policies.oracle_policy(), max_steps=300)
+  assert r.success and not r.wrong_branch and r.max_generation == r.terminal_generation
+
+
+def test_hierarchical_controller_logs_sources_and_holds_for_the_llm(small_tree):
+  from broncho_jax.eval import hierarchy
+  plan = closed_loop.env_lib.BronchoEnv(small_tree).plan_for("RB4")
+  terminal = small_tree.branches[plan.terminal_branch].generation
+  first_gen1 = int(np.argmax(plan.subgoal_generation >= 1))
+  calls = {"n": 0}
+
+  def logits(o, g):  # switch until the first generation-1 subgoal, then forward first
+    calls["n"] += 1
+    row = [5.0, 0.0, 1.0, 1.0, 1.0, 1.0, 2.0] if calls["n"] > first_gen1 else [2.0, 0.0, 1.0, 1.0, 1.0, 1.0, 5.0]
+    return np.tile(np.array(row), (len(o), 1))
+
+  # Decision generation 1: the LLM is asked as soon as a generation-1 subgoal is active.
+  ctl = hierarchy.HierarchicalController(logits, llm_error_rate=0.0, llm_trigger_offset=terminal - 1)
+  (r,) = closed_loop.run_trials(small_tree, ["RB4"], ctl, max_steps=first_gen1 + 12)
+  ex = r.extras
+  assert ex["llm_calls"] == 1 and ex["sources"].get("hold", 0) == 1  # held while the LLM answered
+  assert ex["llm_wait_s"] > 0 and ex["compute_s"] > 0
+  # Three forwards in a row trigger preop's forward-bias query.
+  assert ex["triggers"].get("forward_bias", 0) >= 1
+  moved = ("reactive", "preop", "llm", "critic")
+  assert r.actions == sum(n for s, n in ex["sources"].items() if s in moved)
