@@ -91,6 +91,40 @@ def _cmd_train(args) -> int:
   return 0
 
 
+def _cmd_eval(args) -> int:
+  from broncho_jax import configs
+  from broncho_jax.eval import experiment
+  config = configs.apply_overrides(configs.load_config(args.config), args.overrides)
+  _emit(json.dumps(experiment.run_experiment(config, args.workdir)))
+  return 0
+
+
+def _cmd_export(args) -> int:
+  from broncho_jax import export
+  batch = "b" if args.batch == "b" else int(args.batch)
+  manifest = export.export_bundle(args.workdir, args.out, platforms=tuple(args.platforms.split(",")),
+                                  batch_size=batch, overwrite=args.overwrite, include_critic=args.include_critic)
+  _emit(json.dumps({"bundle": args.out, "files": sorted(manifest.get("files", {})),
+                    "format_version": manifest.get("format_version")}))
+  return 0
+
+
+def _cmd_run(args) -> int:
+  from broncho_jax.runtime import run
+  hw = dict(record_dir=args.record_dir, port=args.port, baudrate=args.baud, device=args.device, video=args.video,
+            goals_dir=args.goals_dir, seed=args.seed)
+  if args.teleop:
+    run.teleop_session(args.robot, args.camera, args.target, args.dwell, domain=args.domain or "phantom",
+                       json_out=args.json, stream=_OUT, **hw)
+    return 0
+  if not args.bundle:
+    raise SystemExit("broncho run needs --bundle DIR (or --teleop)")
+  summary = run.run_bundle(args.bundle, args.robot, args.camera, args.target, args.dwell, args.json, args.max_steps,
+                           strategic=args.strategic, status=not args.no_status,
+                           allow_jax_mismatch=args.allow_jax_mismatch, domain=args.domain, stream=_OUT, **hw)
+  return 0 if summary.get("stop_reason") is not None or summary.get("reached") is not None else 1
+
+
 def _cmd_sweep(args) -> int:
   from broncho_jax import launch_sweep
   _emit(json.dumps(launch_sweep.run_from_args(args)))
@@ -140,6 +174,42 @@ def build_parser() -> argparse.ArgumentParser:
   train.add_argument("--no-progress", action="store_true")
   train.set_defaults(fn=_cmd_train)
 
+  ex = sub.add_parser("export", help="a trained run -> a runtime bundle (jax.export functions, weights, manifest)")
+  ex.add_argument("--workdir", required=True, help="the training run directory")
+  ex.add_argument("--out", required=True, help="bundle directory to write")
+  ex.add_argument("--platforms", default="cpu", help="comma-separated jax.export platforms, e.g. cpu,cuda")
+  ex.add_argument("--batch", default="1", help="batch size of the exported step, or 'b' for a symbolic batch")
+  ex.add_argument("--overwrite", action="store_true")
+  ex.add_argument("--include-critic", action="store_true", help="also export the world-model critic decision")
+  ex.set_defaults(fn=_cmd_export)
+
+  rn = sub.add_parser("run", help="the runtime: fly a robot with an exported bundle (records the episode)")
+  rn.add_argument("--bundle", help="bundle directory from `broncho export`")
+  rn.add_argument("--robot", choices=("sim", "serial"), default="sim")
+  rn.add_argument("--camera", choices=("sim", "device", "video"), default="sim")
+  rn.add_argument("--target", default="RB1")
+  rn.add_argument("--dwell", type=float, default=3.0, help="seconds after each motion (0: simulated time)")
+  rn.add_argument("--max-steps", type=int, default=600)
+  rn.add_argument("--record-dir", default="runs/recorded")
+  rn.add_argument("--port", help="serial port of the robot controller")
+  rn.add_argument("--baud", type=int, default=115200)
+  rn.add_argument("--device", default=0, help="camera index or path for --camera device")
+  rn.add_argument("--video", help="video file for --camera video")
+  rn.add_argument("--goals-dir", help="subgoal images of a user's plan (sorted by name)")
+  rn.add_argument("--strategic", choices=("preop",), default=None, help="add the strategic agent (preop guidance)")
+  rn.add_argument("--seed", type=int, default=0)
+  rn.add_argument("--domain", default=None)
+  rn.add_argument("--json", action="store_true", help="end with one JSON line")
+  rn.add_argument("--no-status", action="store_true", help="no live status line")
+  rn.add_argument("--allow-jax-mismatch", action="store_true")
+  rn.add_argument("--teleop", action="store_true", help="keyboard teleoperation, recorded as a demonstration")
+  rn.set_defaults(fn=_cmd_run)
+
+  ev = sub.add_parser("eval", help="a closed-loop experiment of the paper: tables, t-tests and plots in --workdir")
+  ev.add_argument("--config", required=True, help="experiments/closed_loop_*.py[:arg]")
+  ev.add_argument("--workdir", required=True)
+  ev.set_defaults(fn=_cmd_eval)
+
   sweep = sub.add_parser("sweep", help="expand an experiment's sweep() into runs (local, SLURM array, k8s JobSets)")
   from broncho_jax import launch_sweep  # argparse only; the sweep logic loads lazily
   launch_sweep.add_arguments(sweep)
@@ -158,7 +228,7 @@ def main(argv=None) -> int:
   # `--config.x.y=v` overrides belong to `train` only; anything else unknown is an error as usual.
   args.overrides = [u for u in unknown if u.startswith("--config.")]
   rest = [u for u in unknown if not u.startswith("--config.")]
-  if rest or (args.overrides and args.cmd != "train"):
+  if rest or (args.overrides and args.cmd not in ("train", "eval")):
     parser.error(f"unrecognized arguments: {' '.join(rest or args.overrides)}")
   global _OUT
   _OUT = sys.stdout

@@ -1,0 +1,93 @@
+"""End to end in the simulator: `run_bundle` flies an exported bundle, records the episode, and the data pipeline
+trains on it; with the simulator's expert as the strategic agent the same loop reaches the target; keyboard
+teleoperation records a demonstration the same way."""
+import io
+import json
+import os
+
+import numpy as np
+import pytest
+
+from broncho_jax.runtime import ControlLoop, Decision, load_bundle, run_bundle
+from broncho_jax.runtime.cameras import SimCamera
+from broncho_jax.runtime.loop import FakeClock
+from broncho_jax.runtime.recorder import RUNTIME_LOG, Recorder
+from broncho_jax.runtime.robots import SimRobot, SimWorld
+from broncho_jax.runtime.run import teleop_session
+from broncho_jax.runtime.teleop import ScriptedKeys
+from data_pipeline import build, pipeline, recorded
+
+
+def test_run_bundle_records_an_episode_the_pipeline_reads(mem_bundle, tmp_path, capsys):
+  out = io.StringIO()
+  summary = run_bundle(mem_bundle, robot="sim", camera="sim", target="RB1", dwell=0, json_out=True, max_steps=5,
+                       record_dir=str(tmp_path / "rec"), stream=out)
+  line = json.loads(out.getvalue().strip().splitlines()[-1])
+  assert list(line)[:4] == ["reached", "actions", "max_generation", "episode_dir"]
+  assert line == json.loads(json.dumps(summary))
+  assert line["actions"] == 5 and line["reached"] is False and line["max_generation"] >= 0
+  assert line["holds"] == 0, "simulated frames must pass the frame checks"
+  err = capsys.readouterr().err
+  assert "\r" in err and "step    5 |" in err                  # the live status line
+  ep = recorded.read_episode(line["episode_dir"])
+  assert len(ep["action"]) == 5 and ep["target"] == "RB1" and ep["source"] == "runtime"
+  assert ep["observation/image"].shape == (5, 64, 85, 3) and np.isfinite(ep["observation/pose"]).all()
+  with open(os.path.join(line["episode_dir"], RUNTIME_LOG)) as f:
+    log = [json.loads(x) for x in f]
+  steps = [e for e in log if e["type"] == "step"]
+  assert [e["action"] for e in steps] == [recorded.A.Action(a).name.lower() for a in ep["action"]]
+  assert all(e["source"] == "reactive" and e["timings_ms"]["infer"] > 0 and len(e["logits"]) == 7 for e in steps)
+  with open(os.path.join(line["episode_dir"], "episode.json")) as f:
+    assert json.load(f)["extra"]["summary"]["actions"] == 5
+  # `broncho data build --dataset user --source DIR`, then the training pipeline reads it.
+  built = build.build_user(str(tmp_path / "rec"), str(tmp_path / "data"))
+  assert built["instances"] == 5
+  cfg = pipeline.default_config()
+  cfg.mixture = [{"name": "user", "path": built["path"], "weight": 1.0}]
+  cfg.batch_size, cfg.history = 8, 1
+  batch = next(iter(pipeline.make_pipeline(cfg, train=False, split="all")))
+  assert batch["obs"].shape == (8, 2, 64, 85, 3) and batch["valid"].sum() == 5
+  np.testing.assert_array_equal(batch["action"][batch["valid"]], ep["action"])
+
+
+class SimExpert:
+  """The simulator's expert oracle as the strategic agent (what a perfect long-term agent would say)."""
+
+  def __init__(self, world):
+    self.world = world
+
+  def step(self, ctx):
+    return Decision(int(self.world.env.expert().action), "expert")
+
+
+@pytest.fixture(scope="module")
+def bundle(mem_bundle):
+  return load_bundle(mem_bundle)
+
+
+def test_the_loop_flies_the_simulated_scope_to_the_target(bundle, tmp_path):
+  world = SimWorld("RB1")
+  plan = world.env.plan
+  terminal = world.tree.branches[plan.terminal_branch].generation
+  rec = Recorder(str(tmp_path), "expert", domain="phantom", target="RB1")
+  loop = ControlLoop(bundle, SimRobot(world), SimCamera(world), world.goals, strategic=SimExpert(world),
+                     dwell_s=0.0, clock=FakeClock(), recorder=rec, max_steps=400, status=False)
+  summary = loop.run()
+  assert summary["reached"] and summary["finished"], summary
+  assert summary["max_generation"] == terminal and summary["sources"] == {"expert": summary["actions"]}
+  ep = recorded.read_episode(summary["episode_dir"])
+  assert len(ep["action"]) == summary["actions"] and ep["subgoal_index"][-1] == plan.num_subgoals - 1
+  final = np.linalg.norm(np.asarray(world.env.state.position) - plan.subgoal_positions[-1])
+  assert final <= 4.0
+
+
+def test_keyboard_teleop_records_a_demonstration(tmp_path):
+  keys = ScriptedKeys(["w", "w", "z", "d", "r", " ", "w", "q"])     # z is no command
+  out = io.StringIO()
+  summary = teleop_session("sim", "sim", "RB2", dwell=0.0, record_dir=str(tmp_path), keys=keys, json_out=True,
+                           stream=out)
+  assert json.loads(out.getvalue().splitlines()[-1]) == summary
+  assert summary["stop_reason"] == "operator quit" and summary["actions"] == 6
+  ep = recorded.read_episode(summary["episode_dir"])
+  assert ep["action"].tolist() == [0, 0, 3, 4, 6, 0] and ep["source"] == "teleop" and ep["target"] == "RB2"
+  assert ep["subgoal_index"].tolist() == [0, 0, 0, 0, 0, 1]

@@ -1,0 +1,163 @@
+"""The serial driver against a fake device on a pseudo-terminal: ACK/DONE, ERR, timeouts -> link loss, e-stop."""
+import os
+import threading
+import time
+import tty
+
+import pytest
+
+from broncho_jax import actions as A
+from broncho_jax.runtime.loop import ControlLoop, FakeClock
+from broncho_jax.runtime.robots import LinkLost, RobotError
+from broncho_jax.runtime.serial_robot import SerialRobot
+from tests.runtime.conftest import varied_frames
+from tests.runtime.fakes import ListCamera, ScriptedPolicy
+
+
+class FakeDevice(threading.Thread):
+  """The firmware side of docs/serial_protocol.md on the master end of a pty.
+
+  `script` maps the n-th CMD (0-based) to a behaviour: "ok" (ACK + DONE with telemetry), "err" (ERR LIMIT),
+  "silent" (no answer), "ack_only" (ACK, never DONE), "wrong_seq" (ACK with another number), "fault"
+  (unsolicited FAULT). Every received line is kept in `received`.
+  """
+
+  def __init__(self, script=(), hello="HELLO broncho-serial 1 fake-arm", pong=True):
+    super().__init__(daemon=True)
+    self.master, slave = os.openpty()
+    tty.setraw(slave)
+    self.port = os.ttyname(slave)
+    self._slave = slave
+    self.script, self.hello, self.pong = list(script), hello, pong
+    self.received, self.commands, self._stop = [], 0, threading.Event()
+    self.bend = [0.0, 0.0]
+    self.start()
+
+  def _send(self, line):
+    os.write(self.master, (line + "\n").encode())
+
+  def run(self):
+    buf = b""
+    while not self._stop.is_set():
+      try:
+        chunk = os.read(self.master, 256)
+      except OSError:
+        return
+      buf += chunk
+      while b"\n" in buf:
+        raw, buf = buf.split(b"\n", 1)
+        self._answer(raw.decode().strip())
+
+  def _answer(self, line):
+    self.received.append(line)
+    tok = line.split()
+    if tok[0] == "HELLO" and self.hello:
+      self._send(self.hello)
+    elif tok[0] == "PING" and self.pong:
+      self._send(f"PONG {tok[1]}")
+    elif tok[0] == "STOP":
+      self._send("STOPPED")
+    elif tok[0] == "CMD":
+      seq, behaviour = tok[1], (self.script[self.commands] if self.commands < len(self.script) else "ok")
+      self.commands += 1
+      if behaviour == "ok":
+        self._send("# moving")                      # log lines are ignored by the host
+        self._send(f"ACK {seq}")
+        if tok[2] in ("LEFT", "RIGHT"):
+          self.bend[0] += 9.0 if tok[2] == "RIGHT" else -9.0
+        self._send(f"DONE {seq} bend_h={self.bend[0]} bend_v={self.bend[1]} insertion=2.0")
+      elif behaviour == "err":
+        self._send(f"ERR {seq} LIMIT bending range")
+      elif behaviour == "ack_only":
+        self._send(f"ACK {seq}")
+      elif behaviour == "wrong_seq":
+        self._send(f"ACK {int(seq) + 7}")
+      elif behaviour == "fault":
+        self._send("FAULT motor overcurrent")
+
+  def close(self):
+    self._stop.set()
+    for fd in (self.master, self._slave):
+      try:
+        os.close(fd)
+      except OSError:
+        pass
+
+
+@pytest.fixture
+def device(request):
+  dev = FakeDevice(**getattr(request, "param", {}))
+  yield dev
+  dev.close()
+
+
+def _robot(dev, **kw):
+  return SerialRobot(dev.port, ack_timeout_s=kw.pop("ack", 0.3), motion_timeout_s=kw.pop("motion", 0.5), **kw)
+
+
+def test_command_ack_done_with_telemetry(device):
+  robot = _robot(device)
+  assert robot.device == "fake-arm"
+  ack = robot.execute(A.Action.RIGHT)
+  assert ack.ok and ack.seq == 1 and ack.report == {"bend_deg": [9.0, 0.0], "insertion_mm": 2.0}
+  assert robot.execute(A.Action.SWITCH).ok                     # switch never reaches the wire
+  robot.heartbeat()
+  assert device.received == ["HELLO", "CMD 1 RIGHT", "PING 1"]
+  robot.close()
+
+
+@pytest.mark.parametrize("device", [{"script": ["err", "ok"]}], indirect=True)
+def test_a_refusal_is_reported_and_the_link_stays_up(device):
+  robot = _robot(device)
+  ack = robot.execute(A.Action.LEFT)
+  assert not ack.ok and "LIMIT bending range" in ack.detail
+  assert robot.execute(A.Action.LEFT).ok
+  robot.close()
+
+
+@pytest.mark.parametrize("device,behaviour,timeout", [({"script": ["silent"]}, "silent", 0.3),
+                                                      ({"script": ["ack_only"]}, "ack_only", 0.5)],
+                         indirect=["device"])
+def test_a_missing_answer_is_link_loss_and_sends_stop(device, behaviour, timeout):
+  robot = _robot(device)
+  t0 = time.monotonic()
+  with pytest.raises(LinkLost, match="DONE 1" if behaviour == "ack_only" else "ACK 1"):
+    robot.execute(A.Action.FORWARD)
+  assert timeout <= time.monotonic() - t0 < timeout + 0.5
+  time.sleep(0.05)
+  assert device.received[-1] == "STOP"
+  assert not robot.execute(A.Action.FORWARD).ok             # latched: nothing more goes out
+  assert device.received.count("CMD 1 FORWARD") == 1 and not any(r.startswith("CMD 2") for r in device.received)
+
+
+@pytest.mark.parametrize("device", [{"script": ["wrong_seq"]}, {"script": ["fault"]}], indirect=True)
+def test_wrong_sequence_numbers_and_faults_stop_the_robot(device):
+  robot = _robot(device)
+  with pytest.raises(RobotError):
+    robot.execute(A.Action.UP)
+  assert robot.stopped
+
+
+@pytest.mark.parametrize("device", [{"pong": False}], indirect=True)
+def test_heartbeat_timeout_is_link_loss(device):
+  robot = _robot(device)
+  with pytest.raises(LinkLost, match="PONG 1"):
+    robot.heartbeat()
+
+
+@pytest.mark.parametrize("device", [{"hello": "HELLO other-protocol 3"}, {"hello": ""}], indirect=True)
+def test_handshake_refuses_a_foreign_or_silent_device(device):
+  with pytest.raises(RobotError):
+    _robot(device)
+
+
+@pytest.mark.parametrize("device", [{"script": ["ok", "ok", "silent"]}], indirect=True)
+def test_loop_over_serial_stops_and_reports_on_link_loss(device):
+  clock = FakeClock()
+  robot = _robot(device)
+  loop = ControlLoop(ScriptedPolicy([A.Action.FORWARD]), robot, ListCamera(varied_frames(10, 2), clock),
+                     varied_frames(2, 3), clock=clock, dwell_s=0.0, status=False)
+  summary = loop.run()
+  assert summary["actions"] == 2 and summary["stop_reason"].startswith("link lost")
+  time.sleep(0.05)
+  assert "STOP" in device.received and sum(r.startswith("CMD") for r in device.received) == 3
