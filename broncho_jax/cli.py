@@ -25,9 +25,13 @@ def _print(result: dict, as_json: bool) -> None:
 
 
 def _cmd_demo(args) -> int:
-  from broncho_jax import demo
-  summary = demo.run_demo(args.out, target=args.target)
-  _emit(json.dumps(summary, indent=2))
+  if args.sim_only:
+    from broncho_jax import demo
+    summary = demo.run_demo(args.out, target=args.targets.split(",")[0])
+  else:
+    from broncho_jax import demo_pipeline
+    summary = demo_pipeline.run_demo(args.out, tuple(args.targets.split(",")), scale=args.scale, steps=args.steps)
+  _emit(json.dumps(summary, indent=2, default=str))
   return 0
 
 
@@ -135,9 +139,14 @@ def build_parser() -> argparse.ArgumentParser:
   p = argparse.ArgumentParser(prog="broncho", description=__doc__)
   sub = p.add_subparsers(dest="cmd", required=True)
 
-  demo = sub.add_parser("demo", help="the whole loop on the default phantom (minutes on a laptop CPU)")
+  demo = sub.add_parser("demo", help="the whole loop: data, training, export, runtime flights, report (minutes on "
+                                      "a laptop CPU; re-running reuses what is built)")
   demo.add_argument("--out", default="runs/demo", help="output directory (re-running reuses it)")
-  demo.add_argument("--target", default="RB10", help="segment to fly to")
+  demo.add_argument("--targets", default="RB1,RB4,LB10", help="segments the runtime flies to (comma-separated)")
+  demo.add_argument("--scale", type=float, default=0.2, help="demonstration corpus scale (fraction of the paper's)")
+  demo.add_argument("--steps", type=int, default=400, help="training steps of the small reactive agent")
+  demo.add_argument("--sim-only", action="store_true", help="only the simulated world: expert flights, renders, "
+                    "contamination SSIM")
   demo.set_defaults(fn=_cmd_demo)
 
   sim = sub.add_parser("sim", help="simulated airway world: trees, oracle, artifacts")
@@ -196,7 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
   rn.add_argument("--device", default=0, help="camera index or path for --camera device")
   rn.add_argument("--video", help="video file for --camera video")
   rn.add_argument("--goals-dir", help="subgoal images of a user's plan (sorted by name)")
-  rn.add_argument("--strategic", choices=("preop",), default=None, help="add the strategic agent (preop guidance)")
+  rn.add_argument("--strategic", choices=("preop", "full"), default=None,
+                  help="add the strategic agent: preop guidance, or full (preop + simulated LLM + critic; sim only)")
   rn.add_argument("--seed", type=int, default=0)
   rn.add_argument("--domain", default=None)
   rn.add_argument("--json", action="store_true", help="end with one JSON line")

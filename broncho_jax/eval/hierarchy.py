@@ -18,13 +18,13 @@ import collections
 import time
 from typing import Callable
 
-import jax.numpy as jnp
+import jax
 import numpy as np
 
 from broncho_jax import actions as A
 from broncho_jax.agents import consensus as consensus_lib, llm as llm_lib, preop as preop_lib, providers
 from broncho_jax.agents.strategic import CycleContext, StrategicAgent
-from broncho_jax.sim import env as env_lib, oracle as oracle_lib, planner
+from broncho_jax.sim import env as env_lib, planner
 from broncho_jax.sim.camera import scaled_camera
 
 # logits_fn(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8) -> (B, 7) logits
@@ -38,27 +38,11 @@ class _AcceptAll(consensus_lib.Consensus):
     super().__init__(preop_topk=7, llm_topk=7, critic=critic)
 
 
-def oracle_plan(env: env_lib.BatchedEnv, row: int, steps: int = 5, max_iters: int = 12) -> list[int]:
-  """The expert's next `steps` motion actions for scope `row`, rolled forward from its pose (no rendering)."""
-  plan = env.plans[row]
-  state = env_lib.jax.tree.map(lambda x: x[row], env.states)
-  j = int(np.asarray(env.subgoal)[row])
-  carry = oracle_lib.initial_carry(plan.path, state.position)
-  out = []
-  for _ in range(max_iters):
-    if len(out) == steps:
-      break
-    dec, carry = env_lib._expert_jit(plan.path, carry, state.position, state.rotation,
-                                     jnp.float32(plan.subgoal_s[j]), env.cfg.oracle)
-    a = int(dec.action)
-    if a == A.Action.SWITCH:  # the plan schema has no switch: move on to the next subgoal's motions
-      if j >= plan.num_subgoals - 1:
-        break
-      j += 1
-      continue
-    out.append(a)
-    state, _ = env_lib._step_jit(env.single.scene, state, jnp.int32(a), env.cfg.scope)
-  return out
+def oracle_plan(env: env_lib.BatchedEnv, row: int, steps: int = 5) -> list[int]:
+  """The expert's next `steps` motion actions for scope `row` of a batched environment."""
+  state = jax.tree.map(lambda x: x[row], env.states)
+  return env_lib.expert_plan(env.single.scene, env.plans[row], state, int(np.asarray(env.subgoal)[row]), env.cfg,
+                             steps)
 
 
 class HierarchicalController:

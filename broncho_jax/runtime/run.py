@@ -61,10 +61,23 @@ def phantom_route(target: str) -> dict:
   return plan_route(env_lib.BronchoEnv(airway_gen.default_phantom()), target)
 
 
-def make_strategic(strategic, route: dict):
-  """None, an object with `step(ctx)`, or "preop": the strategic agent with the route's preop priors alone."""
+def make_strategic(strategic, route: dict, world=None, critic=None, llm_error_rate: float = 0.2):
+  """None, an object with `step(ctx)`, "preop" (the strategic agent with the route's preop priors alone), or
+  "full": preop + LLM guidance through the oracle-backed simulated provider (sim robot only; its latency is
+  simulated, not slept) + the consensus with the bundle's world-model critic when it has one."""
   if strategic is None or hasattr(strategic, "step"):
     return strategic
+  if strategic == "full":
+    from broncho_jax.agents import Consensus, LLMGuidance, PreopGuidance, SimulatedProvider, StrategicAgent
+    if world is None or route.get("preop_actions") is None:
+      raise ValueError("--strategic full simulates the LLM with the simulator's expert: it needs --robot sim")
+    from broncho_jax.sim.env import expert_plan
+    env = world.env
+    oracle = lambda: expert_plan(env.scene, env.plan, env.state, env.subgoal, env.cfg)  # noqa: E731
+    provider = SimulatedProvider(oracle, error_rate=llm_error_rate, latency_s=42.3, latency_jitter_s=7.8,
+                                 simulated_time=True)
+    return StrategicAgent(preop=PreopGuidance(route["preop_actions"]), llm=LLMGuidance(provider, backoff_s=0.0),
+                          consensus=Consensus(critic=critic))
   if strategic == "preop":
     from broncho_jax.agents import PreopGuidance, StrategicAgent
     if route.get("preop_actions") is None:
@@ -126,7 +139,7 @@ def run_bundle(bundle_dir: str, robot: str = "sim", camera: str = "sim", target:
     route = {"goals": load_goals(goals_dir, hw), "target": target}
   else:
     route = plan_route(world.env, target) if world is not None else phantom_route(target)
-  strategic = make_strategic(strategic, route)
+  strategic = make_strategic(strategic, route, world, critic=getattr(bundle, "critic", None))
   bundle.policy.warmup()          # compile before the watchdog and the first command, not during them
   estop = EStop()
   safety = SafetyLayer(SafetyLimits(), estop)

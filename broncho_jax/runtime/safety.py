@@ -102,19 +102,26 @@ class SignalEStop:
 
 
 class Watchdog:
-  """Trips `estop` when `kick()` has not been called for `timeout_s` (a background thread checks)."""
+  """Trips `estop` when `kick()` has not been called for `timeout_s` (a background thread checks).
+
+  Armed by the first `kick()` after `start()`, i.e. once the first cycle completed: that cycle compiles what
+  the bundle's warm-up could not (the simulator, a strategic agent's first query), which on a loaded machine
+  took over 15 s; no command is outstanding before it, and every later cycle is guarded.
+  """
 
   def __init__(self, estop: EStop, timeout_s: float, poll_s: float = 0.05):
     self.estop, self.timeout_s, self.poll_s = estop, float(timeout_s), poll_s
     self._last = time.monotonic()
+    self._armed = False
     self._stop = threading.Event()
     self._thread: threading.Thread | None = None
 
   def kick(self) -> None:
     self._last = time.monotonic()
+    self._armed = True
 
   def start(self) -> "Watchdog":
-    self.kick()
+    self._last, self._armed = time.monotonic(), False
     self._thread = threading.Thread(target=self._run, name="broncho-watchdog", daemon=True)
     self._thread.start()
     return self
@@ -122,7 +129,7 @@ class Watchdog:
   def _run(self) -> None:
     while not self._stop.wait(self.poll_s):
       idle = time.monotonic() - self._last
-      if idle > self.timeout_s:
+      if self._armed and idle > self.timeout_s:
         self.estop.trigger(f"watchdog: no completed cycle for {idle:.1f} s (> {self.timeout_s:g} s)")
         return
 

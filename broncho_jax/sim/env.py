@@ -154,6 +154,29 @@ _step_jit = jax.jit(kinematics.step_scope, static_argnums=3)
 _expert_jit = jax.jit(oracle_lib.expert_decision, static_argnums=5)
 
 
+def expert_plan(scene, plan: planner.Plan, state: kinematics.ScopeState, subgoal: int, cfg: EnvConfig = EnvConfig(),
+                steps: int = 5, max_iters: int = 12) -> list[int]:
+  """The expert's next `steps` motion actions from a scope state, rolled forward on the clean geometry (no
+  rendering): what an ideal strategic planner would answer. Switches advance the subgoal and are not listed
+  (the LLM plan schema has none); stops early at the final subgoal."""
+  carry = oracle_lib.initial_carry(plan.path, state.position)
+  out, j = [], int(subgoal)
+  for _ in range(max_iters):
+    if len(out) == steps:
+      break
+    dec, carry = _expert_jit(plan.path, carry, state.position, state.rotation, jnp.float32(plan.subgoal_s[j]),
+                             cfg.oracle)
+    a = int(dec.action)
+    if a == A.Action.SWITCH:
+      if j >= plan.num_subgoals - 1:
+        break
+      j += 1
+      continue
+    out.append(a)
+    state, _ = _step_jit(scene, state, jnp.int32(a), cfg.scope)
+  return out
+
+
 def stack_plans(plans: list[planner.Plan], offsets=None, tilts=None):
   """Stack plans for `rollout_expert`: paths, padded subgoal arc lengths, counts and start states."""
   j_max = max(p.num_subgoals for p in plans)

@@ -113,6 +113,8 @@ def test_estop_latches_and_runs_callbacks_once():
 def test_watchdog_trips_only_without_kicks():
   e = EStop()
   w = Watchdog(e, timeout_s=0.3, poll_s=0.01).start()
+  time.sleep(0.5)               # the first cycle (compilation) is not timed: armed by its first kick
+  assert not e.triggered
   for _ in range(10):
     time.sleep(0.05)
     w.kick()
