@@ -67,6 +67,9 @@ def _cmd_bench(args) -> int:
   elif args.what == "data":
     from broncho_jax import bench
     result = bench.data_benchmark()
+  elif args.what == "critic":
+    from broncho_jax import bench_critic
+    result = bench_critic.benchmark_critic(args.vae, args.dit, ddim_steps=args.ddim_steps)
   else:
     raise SystemExit(f"unknown benchmark {args.what!r}")
   _emit(json.dumps(result))
@@ -105,6 +108,10 @@ def _cmd_eval(args) -> int:
 
 def _cmd_export(args) -> int:
   from broncho_jax import export
+  if args.critic_dit:
+    from broncho_jax.agents import critic
+    critic.use_world_model(args.critic_vae, args.critic_dit, ddim_steps=args.critic_ddim_steps)
+    args.include_critic = True
   batch = "b" if args.batch == "b" else int(args.batch)
   manifest = export.export_bundle(args.workdir, args.out, platforms=tuple(args.platforms.split(",")),
                                   batch_size=batch, overwrite=args.overwrite, include_critic=args.include_critic)
@@ -190,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
   ex.add_argument("--batch", default="1", help="batch size of the exported step, or 'b' for a symbolic batch")
   ex.add_argument("--overwrite", action="store_true")
   ex.add_argument("--include-critic", action="store_true", help="also export the world-model critic decision")
+  ex.add_argument("--critic-dit", default=None, help="world-model (DiT) run of the critic (implies --include-critic)")
+  ex.add_argument("--critic-vae", default=None, help="VAE run of the critic (default: the DiT run's own)")
+  ex.add_argument("--critic-ddim-steps", type=int, default=4)
   ex.set_defaults(fn=_cmd_export)
 
   rn = sub.add_parser("run", help="the runtime: fly a robot with an exported bundle (records the episode)")
@@ -226,7 +236,10 @@ def build_parser() -> argparse.ArgumentParser:
   sweep.set_defaults(fn=_cmd_sweep)
 
   bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
-  bench.add_argument("what", choices=("render", "policy", "data"))
+  bench.add_argument("what", choices=("render", "policy", "data", "critic"))
+  bench.add_argument("--vae", default=None, help="critic: trained VAE run (default: random init; latency is the same)")
+  bench.add_argument("--dit", default=None, help="critic: trained world-model (DiT) run")
+  bench.add_argument("--ddim-steps", type=int, default=4)
   bench.add_argument("--batch", type=int, default=64)
   bench.set_defaults(fn=_cmd_bench)
   return p

@@ -141,6 +141,7 @@ def run_bundle(bundle_dir: str, robot: str = "sim", camera: str = "sim", target:
     route = plan_route(world.env, target) if world is not None else phantom_route(target)
   strategic = make_strategic(strategic, route, world, critic=getattr(bundle, "critic", None))
   bundle.policy.warmup()          # compile before the watchdog and the first command, not during them
+  _warm_critic(bundle, route, int(bundle.manifest["context_size"]) + 1)
   estop = EStop()
   safety = SafetyLayer(SafetyLimits(), estop)
   tree_id = world.tree.tree_id if world is not None else ""
@@ -167,6 +168,19 @@ def run_bundle(bundle_dir: str, robot: str = "sim", camera: str = "sim", target:
           f"max generation {summary['max_generation']}, stop: {summary['stop_reason']}; "
           f"infer p50 {summary['latency_ms']['infer_p50']} ms; episode {summary['episode_dir']}", file=stream)
   return summary
+
+
+def _warm_critic(bundle, route: dict, history_len: int) -> None:
+  """The exported critic compiles once per history length and candidate count (15 s on a loaded CPU: past the
+  watchdog): call it for every history length the loop can pass, with the consensus's two candidates."""
+  critic = getattr(bundle, "critic", None)
+  if critic is None:
+    return
+  goal = np.asarray(route["goals"][0])
+  steps = int(bundle.manifest.get("critic", {}).get("steps", 5)) if isinstance(bundle.manifest.get("critic"), dict) \
+      else 5
+  for n in range(1, history_len + 1):
+    critic(np.repeat(goal[None], n, 0), np.zeros((2, steps), np.int32), goal)
 
 
 def _key_estop(estop: EStop, enabled: bool | None):
