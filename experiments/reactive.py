@@ -5,8 +5,8 @@
   broncho train --config experiments/reactive.py:small --workdir runs/reactive_small
 
 Variants (the argument before any comma): `paper` (ViNT-sized, the paper's recipe, accelerator scale),
-`small` (CPU demos), `tiny` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask
-(e.g. `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`). Everything else is overridden
+`small` (CPU demos), `tiny` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask, corpus
+(phantom | phantoms) and bench_scale (e.g. `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`). Everything else is overridden
 with `--config.section.key=value` (lists as JSON).
 """
 from __future__ import annotations
@@ -18,9 +18,15 @@ from data_pipeline import pipeline
 from data_pipeline.build import dataset_path
 
 
+# Training corpora: `phantom` is the paper's (manual demonstrations in the one phantom); `phantoms` is ours,
+# the same budget flown across a family of training phantoms, for agents that must fly the held-out phantom.
+CORPORA = {"phantom": "demos_phantom", "phantoms": "demos_phantoms"}
+
+
 def parse_arg(arg: str | None) -> dict[str, str]:
   parts = (arg or "small").split(",")
-  out = {"variant": parts[0], "data_dir": "data", "scale": "0.5", "fusion": "", "mask": ""}
+  out = {"variant": parts[0], "data_dir": "data", "scale": "0.5", "fusion": "", "mask": "", "corpus": "phantom",
+         "bench_scale": ""}
   for p in parts[1:]:
     k, _, v = p.partition("=")
     if k not in out:
@@ -32,6 +38,9 @@ def parse_arg(arg: str | None) -> dict[str, str]:
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   a = parse_arg(arg)
   variant, data_dir, scale = a["variant"], a["data_dir"], float(a["scale"])
+  bench_scale = float(a["bench_scale"] or scale)
+  if a["corpus"] not in CORPORA:
+    raise ValueError(f"unknown corpus {a['corpus']!r}; use one of {sorted(CORPORA)}")
   c = ml_collections.ConfigDict()
   c.task = "reactive"
   c.seed = 0
@@ -43,8 +52,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # Input: the phantom manual demonstrations; ablations change the mixture (see ablation_data_scaling.py).
   c.input = pipeline.default_config()
   c.input.history = c.model.context_size
-  c.input.mixture = [{"name": "phantom_manual", "path": dataset_path("demos_phantom", scale, data_dir),
-                      "weight": 1.0}]
+  name = "phantom_manual" if a["corpus"] == "phantom" else a["corpus"]
+  c.input.mixture = [{"name": name, "path": dataset_path(CORPORA[a["corpus"]], scale, data_dir), "weight": 1.0}]
 
   # Optimiser: ViNT's recipe for `paper` (AdamW 5e-4, torch wd 0.01, batch 256, 4-epoch warmup, cosine
   # stepped per epoch, no clipping); the CPU variants keep AdamW/cosine with a per-step schedule.
@@ -58,7 +67,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # Offline benchmark on the held-out phantom (seed 1000), all of it; plus the training data's val split.
   c.evals = ml_collections.ConfigDict({
       "phantom_heldout": {"mixture": [{"name": "benchmark", "path": dataset_path(
-          "benchmark_phantom_heldout", scale, data_dir), "weight": 1.0}], "split": "all", "batch_size": 64},
+          "benchmark_phantom_heldout", bench_scale, data_dir), "weight": 1.0}], "split": "all", "batch_size": 64},
       "val": {"mixture": list(c.input.mixture), "split": "val", "batch_size": 64},
   })
 

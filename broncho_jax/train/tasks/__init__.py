@@ -6,6 +6,9 @@ import importlib
 _TASKS = {
     "reactive": "broncho_jax.train.tasks.reactive:ReactiveTask",
     "gnm": "broncho_jax.train.tasks.reactive:GNMTask",
+    "cyclegan": "broncho_jax.train.tasks.cyclegan:CycleGANTask",
+    "vae": "broncho_jax.train.tasks.world_model:VAETask",
+    "dit": "broncho_jax.train.tasks.world_model:DiTTask",
 }
 
 

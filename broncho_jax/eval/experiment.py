@@ -1,0 +1,213 @@
+"""One closed-loop experiment of the paper, from its config to tables and plots: `broncho eval --config ...`.
+
+An experiment config (`experiments/closed_loop_*.py`) names a world (species, held-out tree seeds, targets,
+appearance domain, respiration, lens contamination), the methods (expert oracle, GNM, ViNT = the reactive
+agent alone, ours = the full hierarchy, or ablations of ours) and the trial seeds. Every method flies the
+same targets with the same seeds in the same trees (`closed_loop.run_trials`, all targets of a tree batched
+in one environment), so the paired t-tests by target compare like with like. The work directory gets
+`closed_loop.json` / `closed_loop.md` (per-trial rows, mean +- SD, paired t-tests against the reference
+method), the paper-style plots, and `summary.json`.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from broncho_jax.eval import closed_loop, hierarchy, metrics, plots, policies, stats
+from broncho_jax.sim import airway_gen, env as env_lib, lens
+
+
+def _tree(species: str, seed: int):
+  if species == "human":
+    return airway_gen.heldout_phantom(seed) if seed == airway_gen.HELDOUT_PHANTOM_SEED else \
+        airway_gen.default_phantom(seed)
+  return airway_gen.make_porcine_tree(seed)
+
+
+def _targets(world, tree) -> list[str]:
+  wanted = list(world.targets) if world.get("targets") else (
+      list(airway_gen.DEFAULT_PHANTOM_TARGETS) if world.species == "human" else list(airway_gen.BOYDEN_SEGMENTS))
+  env = env_lib.BronchoEnv(tree, _env_config(world))
+  ok = []
+  for t in wanted:  # a segment the planner cannot reach in this tree is not a target there
+    try:
+      env.plan_for(t)
+      ok.append(t)
+    except (RuntimeError, KeyError, ValueError) as e:
+      logging.warning("tree %s: target %s skipped (%s)", tree.tree_id, t, e)
+  return ok
+
+
+def _env_config(world) -> env_lib.EnvConfig:
+  return env_lib.EnvConfig(domain=str(world.get("domain", "phantom")),
+                           respiration_amplitude=float(world.get("respiration_amplitude", 0.0)))
+
+
+class LensContaminated:
+  """The camera sees through a contaminated lens: a per-trial film (fixed for the trial) over every frame the
+  policy gets. The simulator's pose, and the expert's metrics, are untouched."""
+
+  def __init__(self, policy, seed: int, params: lens.LensParams = lens.LensParams()):
+    self.policy, self.seed, self.params = policy, seed, params
+    self._apply = jax.jit(jax.vmap(lens.lens_contamination, in_axes=(0, 0, None)))
+
+  def bind(self, env) -> None:
+    self.keys = jax.random.split(jax.random.fold_in(jax.random.key(self.seed), 991), len(env.plans))
+    if hasattr(self.policy, "bind"):
+      self.policy.bind(env)
+
+  def trial_extras(self, i: int) -> dict:
+    return self.policy.trial_extras(i) if hasattr(self.policy, "trial_extras") else {}
+
+  def __call__(self, hist, goal, active):
+    b, p = hist.shape[:2]
+    frames = jnp.asarray(hist, jnp.float32).reshape((b * p,) + hist.shape[2:]) / 255.0
+    keys = jnp.repeat(self.keys, p, axis=0)
+    dirty = np.asarray(jnp.clip(self._apply(frames, keys, self.params) * 255.0 + 0.5, 0, 255)).astype(np.uint8)
+    return self.policy(dirty.reshape(hist.shape), goal, active)
+
+
+def _nodules(world, tree, results) -> dict[str, np.ndarray]:
+  """Nodule targets (world.nodules lists segments): a nodule sits `nodule_offset_mm` beyond the end of the
+  target segment along its axis, as a peripheral lesion just past the reachable airway."""
+  out = {}
+  for r in results:
+    if r.target in tuple(world.get("nodules", ())):
+      seg = tree.branches[airway_gen.plan_target_branches(tree, (r.target,))[r.target]]
+      out[r.target] = np.asarray(seg.end) + float(world.get("nodule_offset_mm", 5.0)) * np.asarray(seg.direction)
+  return out
+
+
+def _history(workdir: str) -> int:
+  with open(os.path.join(workdir, "config.json")) as f:
+    return int(json.load(f)["model"].get("context_size", 1))
+
+
+def make_method(spec, critic=None):
+  """(policy, history) of one method spec: kind expert | reactive | gnm | ours (+ ablation options)."""
+  kind = spec.kind
+  if kind == "expert":
+    return policies.oracle_policy(), 1
+  if kind in ("reactive", "gnm"):
+    return policies.trained_policy(spec.workdir), _history(spec.workdir)
+  if kind == "ours":
+    opts = dict(spec.get("options", {}))
+    use_critic = opts.pop("critic", True)
+    ctl = hierarchy.HierarchicalController(policies.trained_logits(spec.workdir),
+                                           critic=critic if use_critic else None, **opts)
+    return ctl, _history(spec.workdir)
+  raise ValueError(f"unknown method kind {kind!r}; use expert, reactive, gnm or ours")
+
+
+def load_critic(config):
+  """The world-model critic named by config.critic (VAE + DiT run directories), or None."""
+  c = config.get("critic", None)
+  if not c or not c.get("dit_workdir"):
+    return None
+  from broncho_jax.agents import critic as critic_lib
+  return critic_lib.load_critic(c.vae_workdir, c.dit_workdir, **dict(c.get("options", {})))
+
+
+def run_experiment(config, workdir: str) -> dict[str, Any]:
+  os.makedirs(workdir, exist_ok=True)
+  with open(os.path.join(workdir, "config.json"), "w") as f:
+    f.write(config.to_json_best_effort(indent=2))
+  world, t0 = config.world, time.time()
+  critic = load_critic(config)
+  records: list[metrics.TrialRecord] = []
+  skipped, sources, calls = [], {}, {}
+  for tree_seed in world.tree_seeds:
+    tree = _tree(world.species, int(tree_seed))
+    targets = _targets(world, tree)
+    for seed in config.seeds:
+      for spec in config.methods:
+        if spec.kind != "expert" and not os.path.exists(os.path.join(spec.get("workdir", ""), "config.json")):
+          skipped.append(f"{spec.name}: no trained run at {spec.get('workdir')!r}")
+          continue
+        policy, history = make_method(spec, critic)
+        if world.get("lens_contamination", False) and spec.kind != "expert":
+          policy = LensContaminated(policy, int(seed))
+        t1 = time.time()
+        results = closed_loop.run_trials(tree, targets, policy, history=history, max_steps=int(config.max_steps),
+                                         seed=int(seed), keep_frames=True, cfg=_env_config(world),
+                                         start_offset_mm=float(config.get("start_offset_mm", 0.0)))
+        logging.info("%s on %s seed %s: %d trials in %.0f s", spec.name, tree.tree_id, seed, len(results),
+                     time.time() - t1)
+        nodules = _nodules(world, tree, results)
+        for r in results:
+          ex = r.extras
+          records.append(metrics.record_from_trial(
+              r, spec.name, seed=int(seed), condition=f"{tree.tree_id}/seed{seed}",
+              dwell_s=float(config.get("dwell_s", 3.0)), compute_s=float(ex.get("compute_s", 0.0)),
+              llm_wait_s=float(ex.get("llm_wait_s", 0.0)), nodule_mm=nodules.get(r.target)))
+          for k, v in ex.get("sources", {}).items():
+            sources.setdefault(spec.name, {}).setdefault(k, 0)
+            sources[spec.name][k] += int(v)
+          for k in ("llm_calls", "critic_calls"):
+            calls.setdefault(spec.name, {}).setdefault(k, 0)
+            calls[spec.name][k] += int(ex.get(k, 0))
+  records = metrics.attach_expert(records)
+  report = stats.write_report(records, workdir, reference=config.get("reference", None),
+                              pair_on=("target", "seed", "condition"))
+  figures = plots.plot_all(records, workdir)
+  summary = {"experiment": config.name, "workdir": workdir, "seconds": round(time.time() - t0, 1),
+             "skipped": sorted(set(skipped)), "figures": figures,
+             "methods": {m: {k: v.get("mean") for k, v in agg.items()} for m, agg in report["aggregate"].items()}}
+  summary["decision_sources"], summary["strategic_calls"] = sources, calls
+  stats.write_json(os.path.join(workdir, "summary.json"), summary)
+  return summary
+
+
+# ------------------------------------------------------------------------------------------ configs
+DEFAULT_RUNS = {"reactive": "runs/reactive_small", "gnm": "runs/gnm_small", "vae": "runs/vae_small",
+                "dit": "runs/world_model_small"}
+
+
+def parse_arg(arg: str | None) -> dict[str, str]:
+  """`variant[,reactive=DIR][,gnm=DIR][,vae=DIR][,dit=DIR][,max_steps=N]` of an experiment config file."""
+  parts = (arg or "small").split(",")
+  out = {"variant": parts[0], **DEFAULT_RUNS, "max_steps": ""}
+  for p in parts[1:]:
+    k, _, v = p.partition("=")
+    if k not in out:
+      raise ValueError(f"unknown experiment argument {k!r}; known: {sorted(out)}")
+    out[k] = v
+  if out["variant"] not in ("small", "paper", "tiny"):
+    raise ValueError(f"unknown variant {out['variant']!r}; use small, paper or tiny")
+  return out
+
+
+def method(name: str, kind: str, workdir: str = "", **options) -> dict:
+  return {"name": name, "kind": kind, "workdir": workdir, "options": options}
+
+
+def baseline_methods(a: dict) -> list[dict]:
+  """The paper's comparison: expert, GNM, ViNT (the reactive agent alone) and ours (the full hierarchy)."""
+  return [method("expert", "expert"), method("gnm", "gnm", a["gnm"]), method("vint", "reactive", a["reactive"]),
+          method("ours", "ours", a["reactive"])]
+
+
+def closed_loop_config(name: str, a: dict, world: dict, methods: list[dict], *, seeds=(0,),
+                       max_steps: int = 600, reference: str = "ours"):
+  import ml_collections
+  c = ml_collections.ConfigDict()
+  c.name = name
+  c.world = ml_collections.ConfigDict({"species": "human", "tree_seeds": [airway_gen.HELDOUT_PHANTOM_SEED],
+                                       "targets": [], "domain": "phantom", "respiration_amplitude": 0.0,
+                                       "lens_contamination": False, "nodules": [], "nodule_offset_mm": 5.0,
+                                       **world})
+  c.methods = [ml_collections.ConfigDict(m) for m in methods]
+  c.seeds = list(seeds)
+  c.max_steps = int(a["max_steps"] or (120 if a["variant"] == "tiny" else max_steps))
+  c.dwell_s = 3.0
+  c.start_offset_mm = 0.0
+  c.reference = reference
+  c.critic = ml_collections.ConfigDict({"vae_workdir": a["vae"], "dit_workdir": a["dit"], "options": {}})
+  return c

@@ -1,0 +1,37 @@
+"""Ablations of the hierarchy on the held-out phantom: consensus off, critic off, preop off, LLM off, top-K
+values, and early vs late fusion of the reactive agent.
+
+  broncho eval --config experiments/closed_loop_ablations.py:small,reactive=runs/reactive_small --workdir runs/abl
+
+`late=DIR` (a reactive run trained with `fusion=late`) adds the fusion ablation. `sweep()` lists the same variants
+as overrides for `broncho sweep` (one work directory per variant) when they should run as separate jobs.
+"""
+from broncho_jax.eval import experiment
+
+
+def variants(a: dict) -> list[dict]:
+  m, r = experiment.method, a["reactive"]
+  out = [m("ours", "ours", r), m("vint", "reactive", r),
+         m("no_consensus", "ours", r, consensus=False), m("no_critic", "ours", r, critic=False),
+         m("no_preop", "ours", r, preop=False), m("no_llm", "ours", r, llm=False),
+         m("preop_top1", "ours", r, preop_topk=1), m("preop_top5", "ours", r, preop_topk=5),
+         m("llm_top3", "ours", r, llm_topk=3), m("llm_top7", "ours", r, llm_topk=7)]
+  if a.get("late"):
+    out.append(m("ours_late_fusion", "ours", a["late"]))
+  return out
+
+
+def get_config(arg=None):
+  parts = (arg or "small").split(",")
+  late = [p.partition("=")[2] for p in parts if p.startswith("late=")]
+  a = experiment.parse_arg(",".join(p for p in parts if not p.startswith("late=")))
+  a["late"] = late[0] if late else ""
+  methods = [experiment.method("expert", "expert")] + variants(a)
+  return experiment.closed_loop_config("ablations", a, {}, methods)
+
+
+def sweep() -> list[dict]:
+  """One job per hierarchy variant: `methods` replaced by [expert, variant]."""
+  a = experiment.parse_arg("small")
+  a["late"] = ""
+  return [{"methods": [experiment.method("expert", "expert"), v]} for v in variants(a)]

@@ -1,0 +1,24 @@
+"""A tiny closed-loop experiment end to end: config -> trials of every method -> tables, t-tests, plots."""
+import json
+import os
+
+from broncho_jax import configs
+from broncho_jax.eval import experiment
+from tests.runtime.conftest import make_tiny_run
+
+
+def test_tiny_experiment_writes_tables_and_plots(tmp_path):
+  run = make_tiny_run(str(tmp_path / "run"))
+  cfg = configs.load_config(f"experiments/closed_loop_phantom.py:tiny,reactive={run},gnm={tmp_path}/missing,"
+                            f"dit=,max_steps=15")
+  cfg.world.targets = ["RB1", "LB10"]
+  out = experiment.run_experiment(cfg, str(tmp_path / "exp"))
+  assert out["skipped"] == [f"gnm: no trained run at '{tmp_path}/missing'"]
+  assert set(out["methods"]) == {"expert", "vint", "ours"}
+  report = json.load(open(tmp_path / "exp" / "closed_loop.json"))
+  assert len(report["trials"]) == 6 and {c["b"] for c in report["comparisons"]} == {"vint", "expert"}
+  ssim = [c for c in report["comparisons"] if c["metric"] == "ssim" and c["b"] == "vint"][0]
+  assert ssim["n_pairs"] == 2 and "p" in ssim    # paired by target over the two trajectories
+  assert out["decision_sources"]["ours"]  # the hierarchy logged where its decisions came from
+  for path in out["figures"].values():
+    assert os.path.getsize(path) > 1000
