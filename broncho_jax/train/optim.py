@@ -10,7 +10,9 @@ import optax
 
 
 def schedule(cfg) -> optax.Schedule:
-  """opt.schedule: 'cosine' (linear warmup from 0, then cosine to opt.final_lr_frac) or 'constant' (+ warmup).
+  """opt.schedule: 'cosine' (linear warmup from 0, then cosine to opt.final_lr_frac), 'constant' (+ warmup) or
+  'linear_decay' (CycleGAN's n_epochs + n_epochs_decay: constant for the first opt.decay_start_frac of the
+  steps, default half, then linear to 0 at the last step; no warmup).
 
   opt.steps_per_decay_unit > 1 steps the schedule in whole units (ViNT steps per epoch).
   """
@@ -24,8 +26,15 @@ def schedule(cfg) -> optax.Schedule:
   elif cfg.schedule == "constant":
     sched = optax.join_schedules([optax.linear_schedule(0.0, base, max(warmup, 1)), optax.constant_schedule(base)],
                                  [max(warmup, 1)]) if warmup else optax.constant_schedule(base)
+  elif cfg.schedule == "linear_decay":
+    frac = float(cfg.get("decay_start_frac", 0.5))
+    if not 0.0 <= frac < 1.0:
+      raise ValueError(f"opt.decay_start_frac must be in [0, 1), got {frac}")
+    hold = int(round(total * frac))
+    sched = optax.join_schedules([optax.constant_schedule(base),
+                                  optax.linear_schedule(base, 0.0, max(total - hold, 1))], [hold])
   else:
-    raise ValueError(f"unknown schedule {cfg.schedule!r}; use 'cosine' or 'constant'")
+    raise ValueError(f"unknown schedule {cfg.schedule!r}; use 'cosine', 'constant' or 'linear_decay'")
   if unit == 1:
     return sched
   return lambda count: sched((count // unit) * unit)
