@@ -39,10 +39,10 @@ def _stage_train(out: str, scale: float, steps: int) -> str:
   from broncho_jax import configs
   from broncho_jax.train import loop, tasks
   workdir = os.path.join(out, "reactive")
+  if not os.path.exists("experiments/reactive.py"):
+    raise FileNotFoundError("run the demo from the repository root (it trains experiments/reactive.py:small)")
   cfg = configs.load_config(f"experiments/reactive.py:small,data_dir={os.path.join(out, 'data')},"
-                            f"scale={scale},corpus=phantoms") if os.path.exists("experiments/reactive.py") else None
-  if cfg is None:
-    raise FileNotFoundError("run the demo from the repository root (experiments/reactive.py)")
+                            f"scale={scale},corpus=phantoms")
   cfg.train.steps, cfg.train.ckpt_every, cfg.train.eval_every = steps, max(steps // 4, 1), 0
   cfg.opt.warmup_steps = min(int(cfg.opt.warmup_steps), steps // 10)
   cfg.evals = {}
