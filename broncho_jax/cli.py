@@ -228,6 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
   ev = sub.add_parser("eval", help="a closed-loop experiment of the paper: tables, t-tests and plots in --workdir")
   ev.add_argument("--config", required=True, help="experiments/closed_loop_*.py[:arg]")
   ev.add_argument("--workdir", required=True)
+  ev.add_argument("--no-progress", action="store_true", help="accepted for sweep launchers; trials log at INFO")
   ev.set_defaults(fn=_cmd_eval)
 
   sweep = sub.add_parser("sweep", help="expand an experiment's sweep() into runs (local, SLURM array, k8s JobSets)")

@@ -41,9 +41,10 @@ class Run:
   overrides: dict[str, Any]
   workdir: str
   config: str                # the config spec, path[:arg]
+  command: str = "train"     # the broncho subcommand: train, or eval for a closed-loop experiment config
 
   def train_args(self) -> list[str]:
-    """Arguments after `broncho train`."""
+    """Arguments after `broncho <command>`."""
     return ["--config", self.config, "--workdir", self.workdir, "--no-progress"] + [
         f"--config.{k}={_override_text(v)}" for k, v in sorted(self.overrides.items())]
 
@@ -93,6 +94,9 @@ def expand(config_path: str, arg: str | None = None, *, base: str = "runs/sweep"
   if not sweep:
     raise ValueError(f"{config_path}:{sweep_fn_name}() returned no runs")
   spec = config_path if arg is None else f"{config_path}:{arg}"
+  # A closed-loop experiment (world + methods) runs with `broncho eval`; anything else trains.
+  base_cfg = module.get_config(arg) if arg is not None else module.get_config()
+  command = "eval" if ("world" in base_cfg and "methods" in base_cfg) else "train"
   exp_dir = os.path.join(base, experiment_name(config_path, arg))
   runs, seen = [], {}
   for i, overrides in enumerate(sweep):
@@ -102,7 +106,7 @@ def expand(config_path: str, arg: str | None = None, *, base: str = "runs/sweep"
     if name in seen:
       raise ValueError(f"runs {seen[name]} and {i} have the same overrides {overrides}: they would share a workdir")
     seen[name] = i
-    runs.append(Run(i, name, dict(overrides), os.path.join(exp_dir, name), spec))
+    runs.append(Run(i, name, dict(overrides), os.path.join(exp_dir, name), spec, command))
   if validate:
     config = module.get_config(arg) if arg is not None else module.get_config()
     for r in runs:
@@ -123,7 +127,7 @@ def write_manifest(runs: Sequence[Run], backend: str = "local") -> str:
   """base/<experiment>/manifest.json: every run with its overrides, workdir and command (what collect reads)."""
   path = os.path.join(experiment_dir(runs), MANIFEST)
   os.makedirs(os.path.dirname(path), exist_ok=True)
-  entries = [{**dataclasses.asdict(r), "command": shlex.join(["broncho", "train", *r.train_args()])} for r in runs]
+  entries = [{**dataclasses.asdict(r), "command": shlex.join(["broncho", r.command, *r.train_args()])} for r in runs]
   with open(path, "w") as f:
     json.dump({"experiment": os.path.basename(experiment_dir(runs)), "config": runs[0].config, "backend": backend,
                "created": time.strftime("%Y-%m-%dT%H:%M:%S"), "runs": entries}, f, indent=2)
@@ -155,7 +159,7 @@ def run_local(runs: Sequence[Run], processes: int = 1, command: Sequence[str] | 
       if gpus_per_run > 0:
         run_env["CUDA_VISIBLE_DEVICES"] = ",".join(str(slot * gpus_per_run + g) for g in range(gpus_per_run))
       log = open(os.path.join(run.workdir, "train.log"), "ab")
-      proc = subprocess.Popen([*command, "train", *run.train_args()], stdout=log, stderr=subprocess.STDOUT,
+      proc = subprocess.Popen([*command, run.command, *run.train_args()], stdout=log, stderr=subprocess.STDOUT,
                               env=run_env)
       running[proc] = (run, slot, log, time.time())
     time.sleep(0.05)
@@ -210,7 +214,7 @@ def render_jobset(run: Run, image: str, num_processes: int = 1, gpus_per_pod: in
     raise ValueError(f"num_processes must be >= 1, got {num_processes}")
   fields = {"JOB_NAME": k8s_name(run), "IMAGE": image, "NUM_PROCESSES": str(int(num_processes)),
             "GPUS_PER_POD": str(int(gpus_per_pod)), "PVC": pvc, "DATA_PVC": data_pvc,
-            "TRAIN_ARGS": json.dumps(["train", *run.train_args()])}
+            "TRAIN_ARGS": json.dumps([run.command, *run.train_args()])}
   return string.Template(open(template).read()).substitute(fields)
 
 
@@ -315,7 +319,7 @@ def run_from_args(args) -> dict[str, Any]:
   out: dict[str, Any] = {"backend": args.backend, "runs": [
       {"index": r.index, "name": r.name, "workdir": r.workdir, "overrides": r.overrides} for r in runs]}
   if args.dry_run:
-    out["commands"] = [shlex.join(["broncho", "train", *r.train_args()]) for r in runs]
+    out["commands"] = [shlex.join(["broncho", r.command, *r.train_args()]) for r in runs]
     return out
   out["manifest"] = write_manifest(runs, args.backend)
   if args.backend == "local":
