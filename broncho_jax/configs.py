@@ -20,6 +20,18 @@ def split_spec(spec: str) -> tuple[str, str | None]:
   return path, (arg or None)
 
 
+def parse_config_arg(arg: str | None, defaults: dict[str, str], variant: str = "small") -> dict[str, str]:
+  """The argument of `get_config(arg)`: `variant[,key=value...]` with keys limited to `defaults`' (strings)."""
+  parts = (arg or variant).split(",")
+  out = {"variant": parts[0], **defaults}
+  for p in parts[1:]:
+    k, _, v = p.partition("=")
+    if k not in out or k == "variant":
+      raise ValueError(f"unknown config argument {k!r}; known: {sorted(set(out) - {'variant'})}")
+    out[k] = v
+  return out
+
+
 def load_module(path: str):
   if not os.path.exists(path):
     raise FileNotFoundError(f"config file {path!r} does not exist")

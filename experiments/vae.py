@@ -11,20 +11,14 @@ from __future__ import annotations
 
 import ml_collections
 
+from broncho_jax import configs
 from broncho_jax.models import vae as vae_model
 from data_pipeline import pipeline
 from data_pipeline.build import dataset_path
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:
-  parts = (arg or "small").split(",")
-  out = {"variant": parts[0], "data_dir": "data", "scale": "0.5"}
-  for p in parts[1:]:
-    k, _, v = p.partition("=")
-    if k not in out:
-      raise ValueError(f"unknown config argument {k!r}; known: {sorted(out)}")
-    out[k] = v
-  return out
+  return configs.parse_config_arg(arg, {"data_dir": "data", "scale": "0.5"})
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from broncho_jax import configs
 from broncho_jax.eval import closed_loop, hierarchy, metrics, plots, policies, stats
 from broncho_jax.sim import airway_gen, env as env_lib, lens
 
@@ -172,13 +173,7 @@ DEFAULT_RUNS = {"reactive": "runs/reactive_small", "gnm": "runs/gnm_small", "vae
 
 def parse_arg(arg: str | None) -> dict[str, str]:
   """`variant[,reactive=DIR][,gnm=DIR][,vae=DIR][,dit=DIR][,max_steps=N]` of an experiment config file."""
-  parts = (arg or "small").split(",")
-  out = {"variant": parts[0], **DEFAULT_RUNS, "max_steps": ""}
-  for p in parts[1:]:
-    k, _, v = p.partition("=")
-    if k not in out:
-      raise ValueError(f"unknown experiment argument {k!r}; known: {sorted(out)}")
-    out[k] = v
+  out = configs.parse_config_arg(arg, {**DEFAULT_RUNS, "max_steps": ""})
   if out["variant"] not in ("small", "paper", "tiny"):
     raise ValueError(f"unknown variant {out['variant']!r}; use small, paper or tiny")
   return out

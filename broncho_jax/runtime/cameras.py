@@ -68,16 +68,22 @@ class DeviceCamera:
     self.hw, self.flush = hw, int(flush)
 
   def read(self) -> tuple[np.ndarray | None, float]:
-    for _ in range(self.flush):
-      self.cap.grab()
-    ok, bgr = self.cap.read()
-    ts = time.monotonic()
-    if not ok or bgr is None:
-      return None, ts
-    return crop_resize(bgr[..., ::-1], self.hw), ts
+    return _read_capture(self.cap, self.flush, self.hw)
 
   def close(self) -> None:
     self.cap.release()
+
+
+def _read_capture(cap, skip: int, hw: tuple[int, int]) -> tuple[np.ndarray | None, float]:
+  """Drops `skip` frames (stale buffered ones, or a video's frame step), then one RGB frame at the model size and
+  its timestamp; (None, ts) when the capture yields nothing (the frame checks hold the robot)."""
+  for _ in range(skip):
+    cap.grab()
+  ok, bgr = cap.read()
+  ts = time.monotonic()
+  if not ok or bgr is None:
+    return None, ts
+  return crop_resize(bgr[..., ::-1], hw), ts
 
 
 class VideoCamera:
@@ -88,13 +94,7 @@ class VideoCamera:
     self.path, self.hw, self.frame_step = path, hw, max(int(frame_step), 1)
 
   def read(self) -> tuple[np.ndarray | None, float]:
-    for _ in range(self.frame_step - 1):
-      self.cap.grab()
-    ok, bgr = self.cap.read()
-    ts = time.monotonic()
-    if not ok or bgr is None:
-      return None, ts
-    return crop_resize(bgr[..., ::-1], self.hw), ts
+    return _read_capture(self.cap, self.frame_step - 1, self.hw)
 
   def close(self) -> None:
     self.cap.release()
