@@ -124,12 +124,8 @@ class World:
 @functools.lru_cache(maxsize=8)
 def world(species: str, seed: int, env: env_lib.EnvConfig = env_lib.EnvConfig()) -> World:
   """The tree of a species and seed with every target planned once per process (plans are cheap to reuse)."""
-  if species == "human":
-    tree = (airway_gen.heldout_phantom(seed) if seed == airway_gen.HELDOUT_PHANTOM_SEED
-            else airway_gen.default_phantom(seed))
-    targets = airway_gen.DEFAULT_PHANTOM_TARGETS
-  else:
-    tree, targets = airway_gen.make_porcine_tree(seed), airway_gen.BOYDEN_SEGMENTS
+  tree = airway_gen.tree_for(species, seed)
+  targets = airway_gen.DEFAULT_PHANTOM_TARGETS if species == "human" else airway_gen.BOYDEN_SEGMENTS
   scene = scene_from_tree(tree, bucket=SCENE_ROWS)
   branches = airway_gen.plan_target_branches(tree, targets)
   plans = {}

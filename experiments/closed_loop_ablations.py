@@ -22,10 +22,7 @@ def variants(a: dict) -> list[dict]:
 
 
 def get_config(arg=None):
-  parts = (arg or "small").split(",")
-  late = [p.partition("=")[2] for p in parts if p.startswith("late=")]
-  a = experiment.parse_arg(",".join(p for p in parts if not p.startswith("late=")))
-  a["late"] = late[0] if late else ""
+  a = experiment.parse_arg(arg)
   methods = [experiment.method("expert", "expert")] + variants(a)
   return experiment.closed_loop_config("ablations", a, {}, methods)
 
@@ -33,5 +30,4 @@ def get_config(arg=None):
 def sweep() -> list[dict]:
   """One job per hierarchy variant: `methods` replaced by [expert, variant]."""
   a = experiment.parse_arg("small")
-  a["late"] = ""
   return [{"methods": [experiment.method("expert", "expert"), v]} for v in variants(a)]

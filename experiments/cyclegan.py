@@ -22,19 +22,14 @@ import dataclasses
 
 import ml_collections
 
+from broncho_jax import configs
 from broncho_jax.models import cyclegan as cyclegan_model
 from data_pipeline import unpaired_input
 from data_pipeline.build import dataset_path
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:
-  parts = (arg or "small").split(",")
-  out = {"variant": parts[0], "data_dir": "data", "scale": "0.5", "demos_dir": "", "demos_scale": ""}
-  for p in parts[1:]:
-    k, _, v = p.partition("=")
-    if k not in out:
-      raise ValueError(f"unknown config argument {k!r}; known: {sorted(out)}")
-    out[k] = v
+  out = configs.parse_config_arg(arg, {"data_dir": "data", "scale": "0.5", "demos_dir": "", "demos_scale": ""})
   out["demos_dir"] = out["demos_dir"] or out["data_dir"]
   out["demos_scale"] = out["demos_scale"] or out["scale"]
   return out

@@ -25,13 +25,6 @@ from broncho_jax.eval import closed_loop, hierarchy, metrics, plots, policies, s
 from broncho_jax.sim import airway_gen, env as env_lib, lens
 
 
-def _tree(species: str, seed: int):
-  if species == "human":
-    return airway_gen.heldout_phantom(seed) if seed == airway_gen.HELDOUT_PHANTOM_SEED else \
-        airway_gen.default_phantom(seed)
-  return airway_gen.make_porcine_tree(seed)
-
-
 def _targets(world, tree) -> list[str]:
   wanted = list(world.targets) if world.get("targets") else (
       list(airway_gen.DEFAULT_PHANTOM_TARGETS) if world.species == "human" else list(airway_gen.BOYDEN_SEGMENTS))
@@ -125,7 +118,7 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
   records: list[metrics.TrialRecord] = []
   skipped, sources, calls = [], {}, {}
   for tree_seed in world.tree_seeds:
-    tree = _tree(world.species, int(tree_seed))
+    tree = airway_gen.tree_for(world.species, int(tree_seed))
     targets = _targets(world, tree)
     for seed in config.seeds:
       for spec in config.methods:
@@ -172,8 +165,9 @@ DEFAULT_RUNS = {"reactive": "runs/reactive_small", "gnm": "runs/gnm_small", "vae
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:
-  """`variant[,reactive=DIR][,gnm=DIR][,vae=DIR][,dit=DIR][,max_steps=N]` of an experiment config file."""
-  out = configs.parse_config_arg(arg, {**DEFAULT_RUNS, "max_steps": ""})
+  """`variant[,reactive=DIR][,gnm=DIR][,vae=DIR][,dit=DIR][,max_steps=N][,late=DIR]` of an experiment config
+  (`late`: a late-fusion reactive run, for the fusion ablation)."""
+  out = configs.parse_config_arg(arg, {**DEFAULT_RUNS, "max_steps": "", "late": ""})
   if out["variant"] not in ("small", "paper", "tiny"):
     raise ValueError(f"unknown variant {out['variant']!r}; use small, paper or tiny")
   return out

@@ -356,6 +356,15 @@ def heldout_phantom(seed: int = HELDOUT_PHANTOM_SEED) -> AirwayTree:
   return make_human_tree(seed, tree_id=f"phantom-heldout-s{seed}")
 
 
+def tree_for(species: str, seed: int) -> AirwayTree:
+  """The tree of a species and seed: for humans the held-out phantom at its seed, otherwise a phantom-family tree."""
+  if species == "human":
+    return heldout_phantom(seed) if seed == HELDOUT_PHANTOM_SEED else default_phantom(seed)
+  if species == "porcine":
+    return make_porcine_tree(seed)
+  raise ValueError(f"unknown species {species!r}; use human or porcine")
+
+
 def plan_target_branches(tree: AirwayTree, targets: tuple[str, ...] = DEFAULT_PHANTOM_TARGETS,
                          scope_diameter_mm: float = SCOPE_DIAMETER_MM) -> dict[str, int]:
   """Terminal branch id of the planned path to each target segment.
