@@ -18,7 +18,7 @@ def test_tiny_experiment_writes_tables_and_plots(tmp_path):
   report = json.load(open(tmp_path / "exp" / "closed_loop.json"))
   assert len(report["trials"]) == 6 and {c["b"] for c in report["comparisons"]} == {"vint", "expert"}
   ssim = [c for c in report["comparisons"] if c["metric"] == "ssim" and c["b"] == "vint"][0]
-  assert ssim["n_pairs"] == 2 and "p" in ssim    # paired by target over the two trajectories
+  assert ssim["n_pairs"] == 2 and (ssim["p"] is None or 0.0 <= ssim["p"] <= 1.0)  # paired by target
   assert out["decision_sources"]["ours"]  # the hierarchy logged where its decisions came from
   for path in out["figures"].values():
     assert os.path.getsize(path) > 1000
