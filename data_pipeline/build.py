@@ -196,6 +196,7 @@ def build(dataset: str, scale: float = 0.05, data_dir: str = "data", *, seed: in
   if spec.family == "user":
     return build_user(source, data_dir)
   builder_cls = builders.BUILDERS[spec.family]
+  cfg = corpus.gen_config(dataset, cfg)
   config_name = corpus.config_name(dataset, scale, seed)
   path = _dataset_dir(builder_cls, config_name, data_dir)
   if os.path.exists(os.path.join(path, "dataset_info.json")):

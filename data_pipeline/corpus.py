@@ -8,6 +8,8 @@ fraction keeps the paper's composition (rounded, at least one instance each):
 | dataset                     | builder / config                 | instances at scale 1 |
 |-----------------------------|----------------------------------|----------------------|
 | demos_phantom               | broncho_demonstrations/phantom   | 2,865                |
+| demos_phantoms              | broncho_demonstrations/phantoms  | 2,865 (ours: the same budget across training phantoms) |
+| demos_phantoms_recovery     | broncho_demonstrations/phantoms_recovery | 2,865 (ours: demos_phantoms + missed switches) |
 | explore_phantom             | broncho_exploration/phantom      | 8,275 (one triplet per synthetic instance; CycleGAN later) |
 | realgoal_phantom            | broncho_demonstrations/realgoal  | 1,078                |
 | demos_exvivo                | broncho_demonstrations/exvivo    | 5,414                |
@@ -46,6 +48,8 @@ class DatasetSpec:
   description: str
   shard_instances: int | None = None  # instances per generation shard (None: SHARD_INSTANCES); each shard of a
                                       # multi-tree dataset flies its own tree
+  phantom_family: bool = False        # shards fly the training phantoms (generate.phantom_family_seed)
+  gen_overrides: tuple[tuple[str, float], ...] = ()  # GenConfig fields this dataset sets (part of its identity)
 
 
 DATASETS: dict[str, DatasetSpec] = {s.name: s for s in (
@@ -54,7 +58,13 @@ DATASETS: dict[str, DatasetSpec] = {s.name: s for s in (
     DatasetSpec("demos_phantoms", "demonstrations", "phantoms", "phantom", PAPER_INSTANCES["phantom_manual"],
                 "ours: expert demonstrations in a family of training phantoms (human trees 1, 2, ...; one tree per "
                 "256-instance shard), so an agent can generalise to the held-out phantom's anatomy",
-                shard_instances=256),
+                shard_instances=256, phantom_family=True),
+    DatasetSpec("demos_phantoms_recovery", "demonstrations", "phantoms_recovery", "phantom",
+                PAPER_INSTANCES["phantom_manual"],
+                "ours: demos_phantoms with 30% of due subgoal switches missed, so the data holds overshoot states "
+                "labelled switch (recovery from a late switch, which closed-loop flights meet and timely-only "
+                "demonstrations never show)",
+                shard_instances=256, phantom_family=True, gen_overrides=(("miss_switch", 0.3),)),
     DatasetSpec("explore_phantom", "exploration", "phantom", "phantom", PAPER_INSTANCES["phantom_synthetic"],
                 "random exploration triplets in the phantom (source of the CycleGAN synthetic instances)"),
     DatasetSpec("realgoal_phantom", "demonstrations", "realgoal", "phantom", PAPER_INSTANCES["phantom_realgoal"],
@@ -85,6 +95,11 @@ def spec(name: str) -> DatasetSpec:
   if name not in DATASETS:
     raise ValueError(f"unknown dataset {name!r}; valid: {sorted(DATASETS)} (or 'all')")
   return DATASETS[name]
+
+
+def gen_config(name: str, base: generate.GenConfig = generate.GenConfig()) -> generate.GenConfig:
+  """The generator settings dataset `name` is built with: `base` plus the dataset's own overrides."""
+  return dataclasses.replace(base, **dict(spec(name).gen_overrides))
 
 
 def _check_scale(scale: float) -> float:
@@ -125,7 +140,7 @@ def shard_plan(name: str, scale: float, seed: int = 0, shard_instances: int = SH
   for i, start in enumerate(range(0, total, shard_instances)):
     if s.family == "benchmark":
       tree = generate.eval_tree_seed(s.config, i)
-    elif s.config == "phantoms":
+    elif s.phantom_family:
       tree = generate.phantom_family_seed(i)
     else:
       tree = generate.training_tree_seed(s.domain, i)

@@ -6,7 +6,7 @@
 
 Variants (the argument before any comma): `paper` (ViNT-sized, the paper's recipe, accelerator scale),
 `small` (CPU demos), `tiny` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask, corpus
-(phantom | phantoms) and bench_scale (e.g. `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`). Everything else is overridden
+(phantom | phantoms | phantoms_recovery) and bench_scale (e.g. `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`). Everything else is overridden
 with `--config.section.key=value` (lists as JSON).
 """
 from __future__ import annotations
@@ -21,7 +21,8 @@ from data_pipeline.build import dataset_path
 
 # Training corpora: `phantom` is the paper's (manual demonstrations in the one phantom); `phantoms` is ours,
 # the same budget flown across a family of training phantoms, for agents that must fly the held-out phantom.
-CORPORA = {"phantom": "demos_phantom", "phantoms": "demos_phantoms"}
+# `phantoms_recovery` adds overshoot states labelled switch (missed switches), for closed-loop flying.
+CORPORA = {"phantom": "demos_phantom", "phantoms": "demos_phantoms", "phantoms_recovery": "demos_phantoms_recovery"}
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:
@@ -55,6 +56,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       "name": "adamw", "lr": 5e-4, "weight_decay": 0.01, "b1": 0.9, "b2": 0.999, "eps": 1e-8,
       "schedule": "cosine", "warmup_steps": 100, "final_lr_frac": 0.0, "clip_norm": 0.0, "ema_decay": 0.0,
       "steps_per_decay_unit": 1})
+  # The paper's plain cross-entropy; per-action weights (7 floats, Action order) to up-weight rare labels.
+  c.loss = ml_collections.ConfigDict({"class_weights": []})
   c.train = ml_collections.ConfigDict({"steps": 2000, "log_every": 50, "eval_every": 500, "ckpt_every": 500,
                                        "keep": 3, "tensorboard": True, "async": True})
   c.replicas = ml_collections.ConfigDict({"seeds": [], "lrs": []})

@@ -39,6 +39,10 @@ class CycleGANConfig:
   pool_size: int = 50           # generated images each discriminator draws its fakes from
   lambda_cycle: float = 10.0    # weight of each cycle-consistency L1 term
   lambda_identity: float = 0.5  # identity L1 weight, as a fraction of lambda_cycle
+  # Generator upsampling: "transpose" (Zhu et al.'s ConvTranspose2d) or "resize" (nearest x2, then a reflection-
+  # padded 3x3 conv; Odena et al. 2016): a stride-2 transposed 3x3 kernel overlaps unevenly, which shows as a
+  # checkerboard in the translated frames of a briefly trained generator.
+  upsample: str = "transpose"
   height: int = 64
   width: int = 85
 
@@ -48,7 +52,10 @@ class CycleGANConfig:
     unknown = sorted(set(d) - known)
     if unknown:
       raise ValueError(f"unknown CycleGAN config keys {unknown}; known: {sorted(known)}")
-    return cls(**d)
+    cfg = cls(**d)
+    if cfg.upsample not in ("transpose", "resize"):
+      raise ValueError(f"upsample must be 'transpose' or 'resize', got {cfg.upsample!r}")
+    return cfg
 
 
 def cyclegan_config(variant: str) -> CycleGANConfig:
@@ -56,7 +63,7 @@ def cyclegan_config(variant: str) -> CycleGANConfig:
   if variant == "paper":
     return CycleGANConfig(ngf=64, ndf=64, n_blocks=9)
   if variant == "small":
-    return CycleGANConfig(ngf=16, ndf=16, n_blocks=6)
+    return CycleGANConfig(ngf=16, ndf=16, n_blocks=6, upsample="resize")
   if variant == "tiny":
     return CycleGANConfig(ngf=4, ndf=4, n_blocks=1, pool_size=4)
   raise ValueError(f"unknown CycleGAN variant {variant!r}; use paper, small or tiny")
@@ -88,6 +95,17 @@ class UpConv(nnx.Module):
   def __call__(self, x_BxHxWxC: jax.Array) -> jax.Array:
     y = jax.lax.conv_transpose(x_BxHxWxC, self.kernel.value, (2, 2), "SAME", dimension_numbers=_DN)
     return y + self.bias.value
+
+
+class ResizeConv(nnx.Module):
+  """Nearest-neighbour x2 upsampling, then a reflection-padded 3x3 convolution (same output shape as UpConv)."""
+
+  def __init__(self, din: int, dout: int, *, rngs: nnx.Rngs):
+    self.conv = Conv(din, dout, 3, rngs=rngs)
+
+  def __call__(self, x_BxHxWxC: jax.Array) -> jax.Array:
+    x = jnp.repeat(jnp.repeat(x_BxHxWxC, 2, axis=1), 2, axis=2)
+    return self.conv(reflect_pad(x, 1))
 
 
 def instance_norm(x_BxHxWxC: jax.Array, eps: float = 1e-5) -> jax.Array:
@@ -122,7 +140,8 @@ class ResnetGenerator(nnx.Module):
                           for i in range(cfg.n_down)])
     width = cfg.ngf * 2**cfg.n_down
     self.blocks = nnx.List([ResnetBlock(width, rngs=rngs) for _ in range(cfg.n_blocks)])
-    self.up = nnx.List([UpConv(cfg.ngf * 2**(i + 1), cfg.ngf * 2**i, rngs=rngs)
+    up = UpConv if cfg.upsample == "transpose" else ResizeConv
+    self.up = nnx.List([up(cfg.ngf * 2**(i + 1), cfg.ngf * 2**i, rngs=rngs)
                         for i in reversed(range(cfg.n_down))])
     self.head = Conv(cfg.ngf, 3, 7, rngs=rngs)
 

@@ -50,6 +50,10 @@ def test_scale_knob_reproduces_paper_composition():
   assert {s.tree_seed for s in corpus.shard_plan("benchmark_invivo_heldout", 3.0)} == {200, 201}
   assert {s.tree_seed for s in corpus.shard_plan("benchmark_phantom_heldout", 1.0)} == {1000}
   assert all(s.tree_seed == 0 for s in corpus.shard_plan("explore_phantom", 1.0))
+  family = [s.tree_seed for s in corpus.shard_plan("demos_phantoms_recovery", 1.0)]
+  assert family == [s.tree_seed for s in corpus.shard_plan("demos_phantoms", 1.0)] and 1000 not in family
+  assert corpus.gen_config("demos_phantoms_recovery").miss_switch == 0.3
+  assert corpus.gen_config("demos_phantoms").miss_switch == 0.0
   with pytest.raises(ValueError, match="reserved"):
     generate.demonstrations("exvivo", 5, seed=0, tree_seed=101)
   with pytest.raises(ValueError, match="unknown dataset"):

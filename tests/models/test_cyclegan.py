@@ -31,12 +31,26 @@ def test_paper_networks_have_the_reference_parameter_counts():
   assert _count(cg.PatchDiscriminator(cfg, rngs=nnx.Rngs(0))) == 2_764_737
 
 
-def test_generator_keeps_odd_shapes_and_range():
-  g = cg.ResnetGenerator(SMALL, rngs=nnx.Rngs(0))
+@pytest.mark.parametrize("upsample", ["transpose", "resize"])
+def test_generator_keeps_odd_shapes_and_range(upsample):
+  g = cg.ResnetGenerator(dataclasses.replace(SMALL, upsample=upsample), rngs=nnx.Rngs(0))
   x = jax.random.uniform(jax.random.key(0), (2, 32, 37, 3), minval=-1, maxval=1)
   y = nnx.jit(lambda g, x: g(x))(g, x)
   assert y.shape == (2, 32, 37, 3) and y.dtype == jnp.float32
   assert float(jnp.abs(y).max()) <= 1.0
+
+
+def test_resize_upsampling_has_no_checkerboard_on_a_constant_map():
+  """Nearest x2 + reflection-padded conv maps a constant input to a constant output; a stride-2 transposed
+  3x3 conv does not (its kernel taps overlap unevenly: the checkerboard of Odena et al. 2016)."""
+  x = jnp.ones((1, 8, 8, 4))
+  resize = cg.ResizeConv(4, 2, rngs=nnx.Rngs(0))(x)
+  transpose = cg.UpConv(4, 2, rngs=nnx.Rngs(0))(x)
+  assert resize.shape == transpose.shape == (1, 16, 16, 2)
+  assert float(jnp.ptp(resize[0, :, :, 0])) < 1e-6
+  assert float(jnp.ptp(transpose[0, 2:-2, 2:-2, 0])) > 1e-3   # interior: not a border effect
+  with pytest.raises(ValueError, match="upsample"):
+    cg.CycleGANConfig.from_dict({"upsample": "bilinear"})
 
 
 def test_patch_discriminator_is_70x70_with_30x30_output_at_256(monkeypatch):

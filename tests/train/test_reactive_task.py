@@ -52,3 +52,25 @@ def test_golden_loss_of_one_tiny_step(data_dir):
 
 # Recorded from this implementation (tiny variant, seed 0, the batch above): ~log(7) as an untrained head should.
 GOLDEN_LOSS = 1.96962571
+
+
+def test_class_weighted_loss_matches_sklearn_weighted_log_loss(data_dir):
+  """loss.class_weights: the weighted mean of per-sample cross-entropy, as scikit-learn's log_loss with
+  sample_weight = w[label]; an unknown length is refused."""
+  from flax import nnx
+  from sklearn.metrics import log_loss
+  weights = [1.0, 1.0, 2.0, 1.0, 1.0, 1.0, 4.0]
+  cfg = _config(data_dir, **{"loss.class_weights": weights})
+  task = tasks.get_task("reactive")
+  model = task.build_model(cfg, nnx.Rngs(0))
+  rng = np.random.default_rng(1)
+  labels = np.asarray([0, 6, 2, 6, 3], np.int32)
+  batch = {"obs": rng.integers(0, 255, (5, 2, 64, 85, 3), dtype=np.uint8),
+           "goal": rng.integers(0, 255, (5, 64, 85, 3), dtype=np.uint8),
+           "action": labels, "acceptable": np.eye(7, dtype=bool)[labels]}
+  loss, _ = task.loss(model, batch, None, train=False)
+  probs = np.asarray(jax.nn.softmax(task.logits(model, batch), -1), np.float64)
+  expected = log_loss(labels, probs, sample_weight=np.asarray(weights)[labels], labels=list(range(7)))
+  assert float(loss) == pytest.approx(expected, rel=1e-4)
+  with pytest.raises(ValueError, match="class_weights"):
+    tasks.get_task("reactive").build_model(_config(data_dir, **{"loss.class_weights": [1.0, 2.0]}), nnx.Rngs(0))

@@ -21,8 +21,24 @@ from broncho_jax.eval import offline
 class ReactiveTask:
   name = "reactive"
 
+  def __init__(self):
+    self.class_weights = None   # set from config.loss by build_model; None is the paper's plain L_CE
+
+  def configure_loss(self, config) -> None:
+    """`config.loss.class_weights`: one weight per action (empty: unweighted). The weighted mean
+    sum_i w[y_i] CE_i / sum_i w[y_i] (torch's CrossEntropyLoss(weight=...)) lets a rare label such as
+    switch (~7% of expert steps) count for more without changing what the network outputs."""
+    weights = list(config.get("loss", {}).get("class_weights", []) or [])
+    if weights and len(weights) != int(config.model.num_actions):
+      raise ValueError(f"loss.class_weights has {len(weights)} entries; the model has "
+                       f"{config.model.num_actions} actions")
+    if any(w < 0 for w in weights) or (weights and sum(weights) <= 0):
+      raise ValueError(f"loss.class_weights must be non-negative and not all zero, got {weights}")
+    self.class_weights = tuple(float(w) for w in weights) or None
+
   def build_model(self, config, rngs: nnx.Rngs) -> nnx.Module:
     from broncho_jax.models import reactive
+    self.configure_loss(config)
     return reactive.ReactiveAgent(reactive.ReactiveConfig.from_dict(config.model.to_dict()), rngs=rngs)
 
   def logits(self, model, batch):
@@ -33,7 +49,12 @@ class ReactiveTask:
     model.train() if train else model.eval()
     logits = self.logits(model, batch)
     labels = batch["action"]
-    loss = optax.softmax_cross_entropy_with_integer_labels(logits, labels).mean()
+    ce = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
+    if self.class_weights is None:
+      loss = ce.mean()
+    else:
+      w = jnp.asarray(self.class_weights, ce.dtype)[labels]
+      loss = jnp.sum(w * ce) / jnp.maximum(jnp.sum(w), 1e-12)
     pred = jnp.argmax(logits, -1)
     in_set = jnp.take_along_axis(batch["acceptable"], pred[:, None], axis=1)[:, 0]
     return loss, {"accuracy": jnp.mean(pred == labels), "acceptable_accuracy": jnp.mean(in_set)}
@@ -87,6 +108,7 @@ class GNMTask(ReactiveTask):
 
   def build_model(self, config, rngs: nnx.Rngs) -> nnx.Module:
     from broncho_jax.models import gnm
+    self.configure_loss(config)
     return gnm.GNM(gnm.GNMConfig.from_dict(config.model.to_dict()), rngs=rngs)
 
 
