@@ -10,11 +10,16 @@ broncho_jax/eval/style_transfer_eval.py).
 Variants (the argument before any comma): `paper` (Zhu et al.: 9 residual blocks, 64 filters, batch 1,
 200 epochs of which the last 100 decay linearly; accelerator scale), `small` (6 blocks, 16 filters, CPU),
 `tiny` (tests). `key=value` pairs after commas: data_dir / scale (the exploration triplets: the real frames),
-demos_dir / demos_scale (the demonstrations: the virtual frames; default the same as the former).
+demos_dir / demos_scale (the demonstrations: the virtual frames; default the same as the former), virtual
+(`demos` | `explore`: where the virtual frames' poses come from, see below).
 
 Data: real = pre-action frames of the exploration triplets (train side of the trajectory split); virtual =
 the demonstrations' subgoal views plus virtual views rendered at the demonstrations' scope poses (unpaired:
-never at a pose of a real training frame). Held-out exploration trajectories judge the translation.
+never at a pose of a real training frame). With `virtual=explore` the virtual frames are instead rendered at the
+exploration poses of the train side, drawn independently of the real frames (still unpaired: no batch pairs a real
+frame with its own view), so both domains share one pose distribution -- wall contacts and off-axis views that
+expert demonstrations never show; with mismatched distributions a CycleGAN also learns to change the geometry.
+Held-out exploration trajectories judge the translation either way.
 """
 from __future__ import annotations
 
@@ -29,7 +34,10 @@ from data_pipeline.build import dataset_path
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:
-  out = configs.parse_config_arg(arg, {"data_dir": "data", "scale": "0.5", "demos_dir": "", "demos_scale": ""})
+  out = configs.parse_config_arg(arg, {"data_dir": "data", "scale": "0.5", "demos_dir": "", "demos_scale": "",
+                                       "virtual": "demos"})
+  if out["virtual"] not in ("demos", "explore"):
+    raise ValueError(f"virtual must be 'demos' or 'explore', got {out['virtual']!r}")
   out["demos_dir"] = out["demos_dir"] or out["data_dir"]
   out["demos_scale"] = out["demos_scale"] or out["scale"]
   return out
@@ -49,8 +57,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
   c.input = unpaired_input.default_config()
   c.input.real = [{"path": explore, "field": "pre/image", "unique": False, "render": ""}]
-  c.input.virtual = [{"path": demos, "field": "observation/goal", "unique": True, "render": ""},
-                     {"path": demos, "field": "observation/pose", "unique": False, "render": "virtual"}]
+  if a["virtual"] == "demos":
+    c.input.virtual = [{"path": demos, "field": "observation/goal", "unique": True, "render": ""},
+                       {"path": demos, "field": "observation/pose", "unique": False, "render": "virtual"}]
+  else:
+    c.input.virtual = [{"path": explore, "field": "pre/pose", "unique": False, "render": "virtual"}]
 
   # Zhu et al.: Adam(2e-4, b1 0.5), constant for n_epochs then linear to 0 over n_epochs_decay (equal halves).
   # No clipping (global-norm clipping would couple the generator and discriminator updates), no decay.

@@ -188,3 +188,9 @@ def test_config_file_builds_every_variant():
     cg.CycleGANConfig.from_dict(c.model.to_dict())
   with pytest.raises(ValueError, match="unknown CycleGAN config keys"):
     cg.CycleGANConfig.from_dict({"ngf": 4, "bogus": 1})
+  # virtual=explore: virtual views rendered at the exploration poses, the same dataset as the real frames.
+  c = configs.load_config("experiments/cyclegan.py:small,data_dir=/d,virtual=explore")
+  assert [v["path"] for v in c.input.virtual] == [c.input.real[0]["path"]]
+  assert c.input.virtual[0]["render"] == "virtual" and c.input.virtual[0]["field"] == "pre/pose"
+  with pytest.raises(ValueError, match="virtual"):
+    configs.load_config("experiments/cyclegan.py:small,virtual=both")
