@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 from typing import Any, Iterator
 
 import cv2
@@ -104,6 +105,12 @@ class EpisodeWriter:
     self._steps.flush()
     self.num_steps += 1
     return t
+
+  def discard(self) -> None:
+    """Abandons the episode: its directory is removed (e.g. a recording that never got a step)."""
+    if not self._steps.closed:
+      self._steps.close()
+    shutil.rmtree(self.path, ignore_errors=True)
 
   def close(self) -> str:
     """Completes the episode (writes episode.json atomically); returns its directory."""

@@ -1,0 +1,131 @@
+"""DAgger data (Ross et al. 2011): the trained agent flies the training phantoms, the expert labels what it sees.
+
+Behaviour cloning trains on the states the expert visits; closed loop, the agent's own small errors (a switch
+one step late, a bend too few) lead to states the demonstrations never show (overshot subgoals, a scope facing
+the wrong bronchus), and errors compound. DAgger closes the gap: run the current policy, record every state it
+visits with the expert's label and acceptable set, add that to the training corpus, train again.
+
+  python -m data_pipeline.dagger --run runs/r1 --out data/dagger_r1 --trees 1,2,3,4
+  broncho data build --dataset user --source data/dagger_r1 --data-dir data
+  # then mix it in: --config.input.mixture='[{"name": "phantoms", ...}, {"name": "dagger", "path": ..., "weight": 1}]'
+
+Each flight is one closed-loop trial of `eval.closed_loop.run_trials` (so a wrong-branch entry ends the
+recording as it ends a trial), written as recorded episodes (docs/recorded_format.md; source `dagger`). At each
+step the executed action is the expert's with probability `beta` (DAgger's mixing) and the agent's otherwise;
+the label is always the expert's. Trees are training phantoms (`generate.phantom_family_seed`), never the held-out
+phantom.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from broncho_jax import actions as A
+from broncho_jax.sim import airway_gen, pose as pose_lib
+from data_pipeline import recorded
+
+
+class DaggerRecorder:
+  """A `run_trials` policy: records (frame, goal, expert label, acceptable set) per scope, executes the
+  agent's action (the expert's with probability `beta`)."""
+
+  def __init__(self, agent, out_root: str, tree_id: str, targets: list[str], beta: float, seed: int):
+    if not 0.0 <= beta <= 1.0:
+      raise ValueError(f"beta must be in [0, 1], got {beta}")
+    self.agent, self.out_root, self.tree_id, self.targets = agent, out_root, tree_id, list(targets)
+    self.beta, self.rng = float(beta), np.random.default_rng(seed)
+
+  def bind(self, env) -> None:
+    from broncho_jax.sim import oracle as oracle_lib
+    import jax.numpy as jnp
+    self.env = env
+    self.carries = [oracle_lib.initial_carry(p.path, jnp.asarray(env.states.position[i]))
+                    for i, p in enumerate(env.plans)]
+    self.writers = [recorded.EpisodeWriter(self.out_root, f"{self.tree_id}_{t}", domain="phantom",
+                                           tree_id=self.tree_id, target=t, source="dagger",
+                                           extra={"beta": self.beta})
+                    for t in self.targets]
+
+  def _expert(self, i: int):
+    import jax.numpy as jnp
+    from broncho_jax.sim import env as env_lib
+    plan, sub = self.env.plans[i], int(np.asarray(self.env.subgoal)[i])
+    dec, self.carries[i] = env_lib._expert_jit(plan.path, self.carries[i], self.env.states.position[i],
+                                               self.env.states.rotation[i], jnp.float32(plan.subgoal_s[sub]),
+                                               self.env.cfg.oracle)
+    return int(dec.action), np.asarray(dec.acceptable, bool), sub
+
+  def __call__(self, hist, goal, active):
+    proposed = np.asarray(self.agent(hist, goal, active), np.int64)
+    out = np.full(len(active), int(A.Action.SWITCH))
+    for i in np.flatnonzero(active):
+      label, acceptable, sub = self._expert(i)
+      executed = label if self.rng.random() < self.beta else int(proposed[i])
+      pos = np.asarray(self.env.states.position[i], np.float64)
+      quat = pose_lib.quat_from_matrix(np.asarray(self.env.states.rotation[i], np.float64))
+      self.writers[i].add_step(hist[i, -1], goal[i], label, executed_action=executed,
+                               acceptable=[a for a in range(A.NUM_ACTIONS) if acceptable[a]],
+                               pose=np.concatenate([pos, quat]), subgoal_index=sub)
+      out[i] = executed
+    return out
+
+  def close(self) -> int:
+    """Completes every episode that recorded a step (a scope may end before its first); returns the steps."""
+    n = 0
+    for w in self.writers:
+      if w.num_steps:
+        n += w.num_steps
+        w.close()
+      else:
+        w.discard()
+    return n
+
+
+def collect(run: str, out_root: str, tree_seeds: list[int], *, beta: float = 0.0, max_steps: int = 250,
+            seed: int = 0, start_offset_mm: float = 2.5, start_tilt_deg: float = 15.0) -> dict:
+  """Flies the agent of `run` to every reachable target of each training phantom; returns counts."""
+  from broncho_jax.eval import closed_loop, policies
+  from data_pipeline import generate
+  held = set(generate.EVAL_TREE_SEEDS["phantom"]) | {airway_gen.HELDOUT_PHANTOM_SEED}
+  if held & set(tree_seeds):
+    raise ValueError(f"trees {sorted(held & set(tree_seeds))} are held out for evaluation")
+  t0 = time.time()
+  agent = policies.trained_policy(run)
+  steps, trials, success = 0, 0, 0
+  for k, tree_seed in enumerate(tree_seeds):
+    w = generate.world("human", int(tree_seed))
+    targets = sorted(w.plans)
+    rec = DaggerRecorder(agent, out_root, w.tree.tree_id, targets, beta, seed * 1000 + k)
+    try:
+      results = closed_loop.run_trials(w.tree, targets, rec, max_steps=max_steps, seed=seed + k,
+                                       start_offset_mm=start_offset_mm, start_tilt_deg=start_tilt_deg)
+    finally:
+      steps += rec.close()
+    trials += len(results)
+    success += sum(r.success for r in results)
+    print(json.dumps({"tree": w.tree.tree_id, "trials": len(results), "success": sum(r.success for r in results),
+                      "steps": steps}), file=sys.stderr, flush=True)
+  return {"out": out_root, "trees": list(tree_seeds), "trials": trials, "agent_success": success,
+          "steps": steps, "beta": beta, "seconds": round(time.time() - t0, 1)}
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  p.add_argument("--run", required=True, help="trained reactive/GNM work directory")
+  p.add_argument("--out", required=True, help="root directory of the recorded episodes (must not hold them yet)")
+  p.add_argument("--trees", default="1,2,3,4", help="phantom-family tree seeds (comma-separated)")
+  p.add_argument("--beta", type=float, default=0.0, help="chance per step of executing the expert's action")
+  p.add_argument("--max-steps", type=int, default=250)
+  p.add_argument("--seed", type=int, default=0)
+  a = p.parse_args(argv)
+  trees = [int(s) for s in a.trees.split(",") if s.strip()]
+  print(json.dumps(collect(a.run, a.out, trees, beta=a.beta, max_steps=a.max_steps, seed=a.seed)))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
