@@ -70,6 +70,7 @@ def test_class_weighted_loss_matches_sklearn_weighted_log_loss(data_dir):
            "action": labels, "acceptable": np.eye(7, dtype=bool)[labels]}
   loss, _ = task.loss(model, batch, None, train=False)
   probs = np.asarray(jax.nn.softmax(task.logits(model, batch), -1), np.float64)
+  probs /= probs.sum(-1, keepdims=True)   # float32 softmax rows sum to 1 only within ~1e-7
   expected = log_loss(labels, probs, sample_weight=np.asarray(weights)[labels], labels=list(range(7)))
   assert float(loss) == pytest.approx(expected, rel=1e-4)
   with pytest.raises(ValueError, match="class_weights"):
