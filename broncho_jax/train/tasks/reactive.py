@@ -27,7 +27,7 @@ class ReactiveTask:
   def configure_loss(self, config) -> None:
     """`config.loss.class_weights`: one weight per action (empty: unweighted). The weighted mean
     sum_i w[y_i] CE_i / sum_i w[y_i] (torch's CrossEntropyLoss(weight=...)) lets a rare label such as
-    switch (~7% of expert steps) count for more without changing what the network outputs."""
+    switch (4-7% of expert steps) count for more without changing what the network outputs."""
     weights = list(config.get("loss", {}).get("class_weights", []) or [])
     if weights and len(weights) != int(config.model.num_actions):
       raise ValueError(f"loss.class_weights has {len(weights)} entries; the model has "
