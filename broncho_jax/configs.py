@@ -91,3 +91,16 @@ def set_path(config: ml_collections.ConfigDict, dotted: str, value: Any) -> None
       raise TypeError(f"config key {dotted!r} is {type(current).__name__}, got {value!r}") from e
     with node.ignore_type():
       node[leaf] = value
+
+
+def dataclass_kwargs(cls, d, tuple_fields: Sequence[str] = ()) -> dict[str, Any]:
+  """The fields of dataclass `cls` found in `d` (a dict or ConfigDict; other keys ignored), JSON lists turned back
+  into tuples for `tuple_fields` -- how a model config is rebuilt from a run's config.json."""
+  import dataclasses
+  d = dict(d.to_dict() if isinstance(d, ml_collections.ConfigDict) else d)
+  names = {f.name for f in dataclasses.fields(cls)}
+  kw = {k: v for k, v in d.items() if k in names}
+  for name in tuple_fields:
+    if name in kw:
+      kw[name] = tuple(int(v) for v in kw[name])
+  return kw

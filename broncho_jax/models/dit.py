@@ -27,11 +27,11 @@ import math
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 from flax import nnx
 
 from broncho_jax.actions import NUM_ACTIONS
+from broncho_jax import configs
 from broncho_jax.models import layers
 
 NO_ACTION = NUM_ACTIONS   # the action id of context frames (and of dropped actions in training)
@@ -70,12 +70,7 @@ class DiTConfig:
 
   @classmethod
   def from_dict(cls, d) -> "DiTConfig":
-    d = dict(d.to_dict() if isinstance(d, ml_collections.ConfigDict) else d)
-    names = {f.name for f in dataclasses.fields(cls)}
-    kw = {k: v for k, v in d.items() if k in names}
-    if "latent_shape" in kw:
-      kw["latent_shape"] = tuple(int(v) for v in kw["latent_shape"])
-    return cls(**kw).validate()
+    return cls(**configs.dataclass_kwargs(cls, d, ("latent_shape",))).validate()
 
   def to_dict(self) -> dict:
     return dataclasses.asdict(self)

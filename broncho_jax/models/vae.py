@@ -23,9 +23,9 @@ import math
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 from flax import nnx
 
+from broncho_jax import configs
 from broncho_jax.models import layers
 from broncho_jax.sim.camera import MODEL_HEIGHT, MODEL_WIDTH
 
@@ -61,12 +61,7 @@ class VAEConfig:
 
   @classmethod
   def from_dict(cls, d) -> "VAEConfig":
-    d = dict(d.to_dict() if isinstance(d, ml_collections.ConfigDict) else d)
-    names = {f.name for f in dataclasses.fields(cls)}
-    kw = {k: v for k, v in d.items() if k in names}
-    if "channels" in kw:
-      kw["channels"] = tuple(int(c) for c in kw["channels"])
-    return cls(**kw).validate()
+    return cls(**configs.dataclass_kwargs(cls, d, ("channels",))).validate()
 
   def to_dict(self) -> dict:
     return dataclasses.asdict(self)
