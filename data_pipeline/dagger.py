@@ -40,30 +40,21 @@ class DaggerRecorder:
     self.beta, self.rng = float(beta), np.random.default_rng(seed)
 
   def bind(self, env) -> None:
-    from broncho_jax.sim import oracle as oracle_lib
-    import jax.numpy as jnp
+    from broncho_jax.eval import policies
     self.env = env
-    self.carries = [oracle_lib.initial_carry(p.path, jnp.asarray(env.states.position[i]))
-                    for i, p in enumerate(env.plans)]
+    self.expert = policies.oracle_policy()   # the same oracle the harness flies as the "expert" method
+    self.expert.bind(env)
     self.writers = [recorded.EpisodeWriter(self.out_root, f"{self.tree_id}_{t}", domain="phantom",
                                            tree_id=self.tree_id, target=t, source="dagger",
                                            extra={"beta": self.beta})
                     for t in self.targets]
 
-  def _expert(self, i: int):
-    import jax.numpy as jnp
-    from broncho_jax.sim import env as env_lib
-    plan, sub = self.env.plans[i], int(np.asarray(self.env.subgoal)[i])
-    dec, self.carries[i] = env_lib._expert_jit(plan.path, self.carries[i], self.env.states.position[i],
-                                               self.env.states.rotation[i], jnp.float32(plan.subgoal_s[sub]),
-                                               self.env.cfg.oracle)
-    return int(dec.action), np.asarray(dec.acceptable, bool), sub
-
   def __call__(self, hist, goal, active):
     proposed = np.asarray(self.agent(hist, goal, active), np.int64)
     out = np.full(len(active), int(A.Action.SWITCH))
     for i in np.flatnonzero(active):
-      label, acceptable, sub = self._expert(i)
+      dec = self.expert.decision(i)
+      label, acceptable, sub = int(dec.action), np.asarray(dec.acceptable, bool), int(np.asarray(self.env.subgoal)[i])
       executed = label if self.rng.random() < self.beta else int(proposed[i])
       pos = np.asarray(self.env.states.position[i], np.float64)
       quat = pose_lib.quat_from_matrix(np.asarray(self.env.states.rotation[i], np.float64))

@@ -79,16 +79,19 @@ class _OraclePolicy:
     self.carries = [oracle_lib.initial_carry(p.path, jnp.asarray(env.states.position[i]))
                     for i, p in enumerate(env.plans)]
 
-  def __call__(self, obs, goal, active):
+  def decision(self, i: int):
+    """The expert's decision (OracleOutput) for scope `i` toward its active subgoal; advances its carry."""
     from broncho_jax.sim import env as env_lib
+    plan, sub = self.env.plans[i], int(np.asarray(self.env.subgoal)[i])
+    dec, self.carries[i] = env_lib._expert_jit(plan.path, self.carries[i], self.env.states.position[i],
+                                               self.env.states.rotation[i], jnp.float32(plan.subgoal_s[sub]),
+                                               self.env.cfg.oracle)
+    return dec
+
+  def __call__(self, obs, goal, active):
     out = np.full(len(active), 6)
-    sub = np.asarray(self.env.subgoal)
     for i in np.flatnonzero(active):
-      plan = self.env.plans[i]
-      dec, self.carries[i] = env_lib._expert_jit(plan.path, self.carries[i], self.env.states.position[i],
-                                                 self.env.states.rotation[i], jnp.float32(plan.subgoal_s[sub[i]]),
-                                                 self.env.cfg.oracle)
-      out[i] = int(dec.action)
+      out[i] = int(self.decision(i).action)
     return out
 
 
