@@ -10,6 +10,7 @@ fraction keeps the paper's composition (rounded, at least one instance each):
 | demos_phantom               | broncho_demonstrations/phantom   | 2,865                |
 | demos_phantoms              | broncho_demonstrations/phantoms  | 2,865 (ours: the same budget across training phantoms) |
 | demos_phantoms_recovery     | broncho_demonstrations/phantoms_recovery | 2,865 (ours: demos_phantoms + missed switches) |
+| demos_phantoms_relabel      | broncho_demonstrations/phantoms_relabel | 2,865 (ours: recovery + goal-relabelled states) |
 | explore_phantom             | broncho_exploration/phantom      | 8,275 (one triplet per synthetic instance; CycleGAN later) |
 | realgoal_phantom            | broncho_demonstrations/realgoal  | 1,078                |
 | demos_exvivo                | broncho_demonstrations/exvivo    | 5,414                |
@@ -65,6 +66,13 @@ DATASETS: dict[str, DatasetSpec] = {s.name: s for s in (
                 "labelled switch (recovery from a late switch, which closed-loop flights meet and timely-only "
                 "demonstrations never show)",
                 shard_instances=256, phantom_family=True, gen_overrides=(("miss_switch", 0.3),)),
+    DatasetSpec("demos_phantoms_relabel", "demonstrations", "phantoms_relabel", "phantom",
+                PAPER_INSTANCES["phantom_manual"],
+                "ours: demos_phantoms_recovery plus goal-relabelled copies of the flown states (relabel.py): "
+                "toward the next subgoal (30% of flights) and toward 4 other targets where the routes part, so "
+                "switching and the turn at a bifurcation must follow the goal image",
+                shard_instances=256, phantom_family=True,
+                gen_overrides=(("miss_switch", 0.3), ("relabel_next_goal", 0.3), ("relabel_other_targets", 4))),
     DatasetSpec("explore_phantom", "exploration", "phantom", "phantom", PAPER_INSTANCES["phantom_synthetic"],
                 "random exploration triplets in the phantom (source of the CycleGAN synthetic instances)"),
     DatasetSpec("realgoal_phantom", "demonstrations", "realgoal", "phantom", PAPER_INSTANCES["phantom_realgoal"],

@@ -39,7 +39,7 @@ from broncho_jax.sim import airway_gen, appearance as appearance_lib, artifacts,
 from broncho_jax.sim import oracle, planner, pose as pose_lib, render, rollouts
 from broncho_jax.sim.scene import Scene, scene_from_tree
 from broncho_jax.sim.tree import AirwayTree
-from data_pipeline import schema
+from data_pipeline import relabel, schema
 
 SCENE_ROWS = 512
 EVAL_TREE_SEEDS = {"phantom": (airway_gen.HELDOUT_PHANTOM_SEED,), "exvivo": (100, 101, 102), "invivo": (200, 201)}
@@ -67,6 +67,11 @@ class GenConfig:
   # Chance that a due subgoal switch is executed as a forward step instead (rollouts.rollout_expert): puts
   # overshoot states, labelled switch, into the data. 0 keeps the generator's original output.
   miss_switch: float = 0.0
+  # Goal relabelling (relabel.py): the chance per flight of adding its states labelled toward the next subgoal,
+  # and how many other targets' plans each flight is also labelled toward. Relabelled instances count in the
+  # budget and reuse the flight's frames. 0 keeps the generator's original output.
+  relabel_next_goal: float = 0.0
+  relabel_other_targets: int = 0
   explore_steps: int = 48
   explore_tilt_deg: float = 20.0
   artifact_hold_steps: int = 6          # mucus/bubbles/blood stay put this many steps, then move
@@ -245,7 +250,7 @@ def _fly_batch(w: World, rng: np.random.Generator, key: jax.Array, cfg: GenConfi
                                          epsilon, cfg.miss_switch, steps=cfg.max_steps, spec=cfg.env.scope,
                                          ocfg=cfg.env.oracle)
   rec, done = jax.device_get(rec), np.asarray(done)
-  fields = ("position", "rotation", "action", "executed", "acceptable", "subgoal", "generation", "contact")
+  fields = ("position", "rotation", "action", "executed", "acceptable", "subgoal", "generation", "contact", "branch")
   flights = []
   for i in np.flatnonzero(done):  # an unfinished flight is not an expert demonstration
     v = np.flatnonzero(rec["valid"][i])
@@ -271,8 +276,17 @@ def _flown_episodes(domain: str, w: World, budget: int, seed: int, cfg: GenConfi
         break
       take = min(len(f["action"]), remaining)
       ep_key = _fold(base, f"episode{batch}-{f['slot']}")
-      chosen.append((f, take, ep_key, perception.breath(take), perception.strengths(take)))
       remaining -= take
+      segments = []
+      if cfg.relabel_next_goal > 0 or cfg.relabel_other_targets > 0:
+        for seg in relabel.flight_relabels(w.plans, f, take, rng, next_goal=cfg.relabel_next_goal,
+                                           other_targets=cfg.relabel_other_targets, pad_to=cfg.max_steps,
+                                           ocfg=cfg.env.oracle):
+          n = min(len(seg["action"]), remaining)
+          if n > 0:
+            segments.append((seg, n))
+            remaining -= n
+      chosen.append((f, take, ep_key, perception.breath(take), perception.strengths(take), segments))
     if not chosen:
       batch += 1
       continue
@@ -287,15 +301,21 @@ def _flown_episodes(domain: str, w: World, budget: int, seed: int, cfg: GenConfi
     frames = render_uint8(w, pos, rot, app, keys, style="real", chunk=cfg.render_chunk, breath=breath,
                           scene_fx=fx)
     start = 0
-    for f, t, *_ in chosen:
+    for f, t, *_, segs in chosen:
       goals = _goal_views(w, f["plan"], goal_style, goal_params, seed, cfg.render_chunk)
       ep = _flight_episode(f, t, frames[start:start + t], goals, domain=domain, tree_id=w.tree.tree_id,
                            trajectory_id=f"{source}/{w.tree.tree_id}/{f['plan'].target}/{seed}-{batch}-{f['slot']}",
                            source=source)
       if check_sets:
         schema.check_acceptable_sets(ep["acceptable"], ep["trajectory_id"])
-      start += t
       yield ep
+      for seg, n in segs:
+        views = _goal_views(w, seg["plan"], goal_style, goal_params, seed, cfg.render_chunk)
+        a = start + seg["start"]
+        yield _flight_episode(seg, n, frames[a:a + n], views, domain=domain, tree_id=w.tree.tree_id,
+                              trajectory_id=f"{ep['trajectory_id']}/relabel-{seg['kind']}",
+                              source="expert_relabel")
+      start += t
     batch += 1
 
 

@@ -6,7 +6,7 @@
 
 Variants (the argument before any comma): `paper` (ViNT-sized, the paper's recipe, accelerator scale),
 `small` (CPU demos), `tiny` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask, corpus
-(phantom | phantoms | phantoms_recovery) and bench_scale (e.g. `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`). Everything else is overridden
+(phantom | phantoms | phantoms_recovery | phantoms_relabel) and bench_scale (e.g. `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`). Everything else is overridden
 with `--config.section.key=value` (lists as JSON).
 """
 from __future__ import annotations
@@ -21,8 +21,10 @@ from data_pipeline.build import dataset_path
 
 # Training corpora: `phantom` is the paper's (manual demonstrations in the one phantom); `phantoms` is ours,
 # the same budget flown across a family of training phantoms, for agents that must fly the held-out phantom.
-# `phantoms_recovery` adds overshoot states labelled switch (missed switches), for closed-loop flying.
-CORPORA = {"phantom": "demos_phantom", "phantoms": "demos_phantoms", "phantoms_recovery": "demos_phantoms_recovery"}
+# `phantoms_recovery` adds overshoot states labelled switch (missed switches), for closed-loop flying;
+# `phantoms_relabel` adds the same states labelled toward other goals (data_pipeline/relabel.py).
+CORPORA = {"phantom": "demos_phantom", "phantoms": "demos_phantoms", "phantoms_recovery": "demos_phantoms_recovery",
+           "phantoms_relabel": "demos_phantoms_relabel"}
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:

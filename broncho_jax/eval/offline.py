@@ -14,7 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
-from broncho_jax.actions import NUM_ACTIONS
+from broncho_jax.actions import NUM_ACTIONS, Action
 
 
 def _indicator(pred: np.ndarray) -> np.ndarray:
@@ -72,3 +72,14 @@ def by_domain(pred, acceptable, domains) -> dict[str, dict[str, float]]:
   domains = np.asarray(domains)
   return {str(d): multilabel_prf(np.asarray(pred)[domains == d], np.asarray(acceptable)[domains == d])
           for d in np.unique(domains)}
+
+
+def switch_scores(pred, acceptable) -> dict[str, float]:
+  """The switch class alone (precision, recall among pairs where switch is acceptable, and counts): the label
+  closed-loop success hinges on, a few percent of the pairs, so the pooled scores hide it."""
+  pred, acc = np.asarray(pred, np.int64), np.asarray(acceptable, bool)
+  s = int(Action.SWITCH)
+  predicted, allowed = pred == s, acc[:, s]
+  tp = int((predicted & allowed).sum())
+  return {"switch_precision": float(_safe_div(tp, predicted.sum())),
+          "switch_recall": float(_safe_div(tp, allowed.sum())), "switch_predicted": int(predicted.sum()), "switch_acceptable": int(allowed.sum())}

@@ -7,7 +7,9 @@
   call, the goal unchanged (late fusion: its embedding cached, one backbone pass; early fusion: two passes);
 - train_samples_per_s: a full jitted train step at `batch` (forward in training mode with BatchNorm batch
   statistics, dropout and drop-connect; softmax cross-entropy; backward; AdamW) on random data;
-- params: parameters of the (early-fusion) network.
+- params: parameters of the (early-fusion) network;
+- step_ms_p50_{late,early}_bf16: the same step with `stream_params(matmul_dtype=bfloat16)` (every dot's kernel
+  in bfloat16, float32 accumulation): a batch-1 step is bound by the weight bytes it streams from memory.
 
 The train step timed is the shared training core's (`broncho_jax.train.state.make_train_step`), so the
 figure is what `broncho train` runs.
@@ -42,9 +44,9 @@ def _percentiles(times_s: list[float]) -> tuple[float, float]:
 
 
 def bench_stream(model: nnx.Module, steps: int = 100, warmup: int = 5, hw: tuple[int, int] = (64, 85),
-                 seed: int = 0) -> tuple[float, float]:
+                 seed: int = 0, matmul_dtype: Any = jnp.float32) -> tuple[float, float]:
   """(p50, p99) ms of the batch-1 streaming step with a fresh frame each call and the goal unchanged."""
-  params = policy_step.stream_params(model)
+  params = policy_step.stream_params(model, matmul_dtype=matmul_dtype)
   state = policy_step.init_stream_state(params, 1)
   frames = np.random.default_rng(seed).random((8, 1) + hw + (3,), np.float32)
   frames = [jax.device_put(f) for f in frames]   # on device before timing: the runtime's camera path is separate
@@ -93,7 +95,10 @@ def benchmark_policy(variant: str = "paper", stream_steps: int = 100, train_step
   early = build_policy("reactive", variant, seed=seed, fusion="early")
   p50_late, p99_late = bench_stream(late, stream_steps, seed=seed)
   p50_early, p99_early = bench_stream(early, stream_steps, seed=seed)
+  bf16_late, _ = bench_stream(late, stream_steps, seed=seed, matmul_dtype=jnp.bfloat16)
+  bf16_early, _ = bench_stream(early, stream_steps, seed=seed, matmul_dtype=jnp.bfloat16)
   return {"step_ms_p50_late": round(p50_late, 3), "step_ms_p99_late": round(p99_late, 3),
           "step_ms_p50_early": round(p50_early, 3), "step_ms_p99_early": round(p99_early, 3),
           "train_samples_per_s": round(bench_train(variant, batch, train_steps, seed=seed), 2) if train else None,
-          "batch": batch, "params": count_params(early)}
+          "batch": batch, "params": count_params(early),
+          "step_ms_p50_late_bf16": round(bf16_late, 3), "step_ms_p50_early_bf16": round(bf16_early, 3)}

@@ -92,3 +92,36 @@ def rollout_explore(scene: Scene, states, keys, *, steps: int, spec: kinematics.
   """Random exploration from B start states: per-step (pose, action, next pose, contact) records."""
   fn = functools.partial(_explore_episode, steps=steps, spec=spec)
   return jax.vmap(fn, in_axes=(None, 0, 0))(scene, states, keys)
+
+
+def _relabel_episode(path, subgoal_s, num_subgoals, positions, rotations, fixed_goal, *, ocfg):
+  carry = oracle_lib.initial_carry(path, positions[0])
+  last = num_subgoals - 1
+
+  def body(c, x):
+    oc, j = c
+    pos, rot, fixed = x
+    goal = jnp.where(fixed >= 0, jnp.minimum(fixed, last), j)
+    out, oc2 = oracle_lib.expert_decision(path, oc, pos, rot, subgoal_s[goal], ocfg)
+    # The tracked subgoal advances when the expert would switch at it (the carry update does not depend on
+    # the subgoal, so the second decision only reads its label).
+    at_j, _ = oracle_lib.expert_decision(path, oc, pos, rot, subgoal_s[j], ocfg)
+    j2 = jnp.where((at_j.action == A.Action.SWITCH) & (j < last), j + 1, j)
+    rec = dict(action=out.action, acceptable=out.acceptable, goal=goal, generation=path.generation[oc2.progress])
+    return (oc2, j2), rec
+
+  return jax.lax.scan(body, (carry, jnp.int32(0)), (positions, rotations, fixed_goal))[1]
+
+
+@functools.partial(jax.jit, static_argnames=("ocfg",))
+def relabel_expert(path, subgoal_s, num_subgoals, positions, rotations, fixed_goal,
+                   ocfg: oracle_lib.OracleConfig = oracle_lib.OracleConfig()):
+  """The expert's labels for states someone else flew, toward a plan's subgoals (goal relabelling).
+
+  positions (T, 3), rotations (T, 3, 3): the visited states in order; `fixed_goal` (T,) int: the subgoal index
+  each state is labelled toward, or -1 to track it (the first subgoal the expert would not yet have switched
+  at, as if it had flown these states itself). Returns per-state records: action, acceptable (7,), goal index
+  and the path generation at the state. Pad T to a fixed length to compile once.
+  """
+  return _relabel_episode(path, subgoal_s, num_subgoals, positions, rotations, jnp.asarray(fixed_goal, jnp.int32),
+                          ocfg=ocfg)

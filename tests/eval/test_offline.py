@@ -43,3 +43,13 @@ def test_by_domain_splits():
   dom = np.array(["phantom", "invivo"] * 30)
   res = offline.by_domain(pred, acc, dom)
   assert set(res) == {"phantom", "invivo"} and res["phantom"]["n"] == 30
+
+
+def test_switch_scores_match_scikit_learn_on_the_switch_column():
+  from sklearn.metrics import precision_score, recall_score
+  pred, acc = _data(seed=3)
+  ours = offline.switch_scores(pred, acc)
+  # Switch is correct when predicted and acceptable: binary precision/recall of (pred == switch) vs acc[:, 6].
+  assert ours["switch_precision"] == pytest.approx(precision_score(acc[:, 6], pred == 6, zero_division=0))
+  assert ours["switch_recall"] == pytest.approx(recall_score(acc[:, 6], pred == 6, zero_division=0))
+  assert ours["switch_predicted"] == int((pred == 6).sum()) and ours["switch_acceptable"] == int(acc[:, 6].sum())

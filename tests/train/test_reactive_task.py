@@ -32,8 +32,30 @@ def test_tiny_reactive_run_trains_and_evaluates(data_dir, tmp_path):
   evals = [r for r in rows if "eval/phantom_heldout/accuracy" in r]
   assert evals and 0.0 <= evals[-1]["eval/phantom_heldout/accuracy"] <= 1.0
   assert evals[-1]["eval/phantom_heldout/n"] > 0
+  assert 0.0 <= evals[-1]["eval/phantom_heldout/accuracy_shuffled_goal"] <= 1.0
+  assert evals[-1]["eval/phantom_heldout/switch_acceptable"] >= 0
   assert np.isfinite([r["train/loss"] for r in rows if "train/loss" in r]).all()
   assert int(res["state"].step) == 4
+
+
+def test_shuffled_goal_accuracy_separates_goal_blind_from_goal_reading_policies():
+  """A policy that ignores its goal scores the same with shuffled goals; one that reads it loses accuracy."""
+  from broncho_jax.train.tasks.reactive import _shuffled_goal_accuracy
+  rng = np.random.default_rng(0)
+  n, b = 96, 32
+  goal_code = rng.integers(0, 7, n)                       # each instance's goal "says" its action
+  goals = np.broadcast_to(goal_code[:, None, None, None], (n, 2, 2, 3)).astype(np.uint8)
+  obs = np.zeros((n, 2, 2, 2, 3), np.uint8)
+  acceptable = np.eye(7, dtype=bool)[goal_code]
+  valid = np.ones(b, bool)
+  valid[-3:] = False                                     # padded rows are left out
+  kept = [(obs[i:i + b], goals[i:i + b], valid) for i in range(0, n, b)]
+  acc = np.concatenate([a[v] for a, v in zip(np.split(acceptable, n // b), [valid] * (n // b))])
+  reads_goal = lambda batch: {"pred": batch["goal"][:, 0, 0, 0].astype(np.int64)}   # noqa: E731
+  blind = lambda batch: {"pred": np.zeros(len(batch["goal"]), np.int64)}           # noqa: E731
+  truth_blind = float(acc[:, 0].mean())
+  assert _shuffled_goal_accuracy(blind, kept, acc) == pytest.approx(truth_blind)
+  assert _shuffled_goal_accuracy(reads_goal, kept, acc) < 0.5   # 1.0 with its own goals
 
 
 def test_golden_loss_of_one_tiny_step(data_dir):

@@ -79,7 +79,7 @@ class ReactiveTask:
       cfg.mixture = list(ev.mixture)
       split = ev.get("split", "val")
       cfg.val_fraction = float(ev.get("val_fraction", cfg.val_fraction))
-      preds, accs, doms = [], [], []
+      preds, accs, kept = [], [], []
       try:
         batches = pipeline.make_pipeline(cfg, train=False, split=split)
       except ValueError as e:  # e.g. a small corpus whose trajectories all fell on the train side
@@ -92,14 +92,34 @@ class ReactiveTask:
         res = eval_fn({k: batch[k] for k in ("obs", "goal")})
         preds.append(np.asarray(res["pred"])[valid])
         accs.append(batch["acceptable"][valid])
-        doms.append(batch["domain_id"][valid])
+        kept.append((batch["obs"], batch["goal"], valid))
       if not preds:
         continue
       pred, acc = np.concatenate(preds), np.concatenate(accs)
       res = offline.multilabel_prf(pred, acc)
       res["chance_accuracy"] = offline.chance_accuracy(acc)
+      res.update(offline.switch_scores(pred, acc))
+      res["accuracy_shuffled_goal"] = _shuffled_goal_accuracy(eval_fn, kept, acc)
       out.update({f"eval/{name}/{k}": v for k, v in res.items()})
     return out
+
+
+def _shuffled_goal_accuracy(eval_fn, kept, acceptable: np.ndarray, seed: int = 0) -> float:
+  """Accuracy when every observation is paired with another instance's goal (a fixed permutation of the whole
+  eval set), scored against the true acceptable sets. Close to `accuracy`: the policy barely reads its goal
+  (it flies by the frame alone), which offline accuracy cannot show and closed-loop flights pay for at every
+  switch and bifurcation."""
+  goals = np.concatenate([g[v] for _, g, v in kept])
+  perm = np.random.default_rng(seed).permutation(len(goals))
+  preds, start = [], 0
+  for obs, goal, valid in kept:
+    n = int(valid.sum())
+    swapped = np.array(goal)
+    swapped[valid] = goals[perm[start:start + n]]
+    preds.append(np.asarray(eval_fn({"obs": obs, "goal": swapped})["pred"])[valid])
+    start += n
+  pred = np.concatenate(preds)
+  return float(acceptable[np.arange(len(pred)), pred].mean())
 
 
 class GNMTask(ReactiveTask):

@@ -1,0 +1,83 @@
+"""Goal relabelling (data_pipeline/relabel.py): the expert's labels for flown states toward other goals.
+
+- relabelling an unperturbed flight toward its own plan, with the subgoal tracked, gives back the flight's own
+  labels and subgoal indices (the tracking is the expert's own switching);
+- a segment toward another target lies on that target's route, carries that target's subgoals (never the
+  flown ones, but for its first context state) and disagrees with the flown labels where the routes part;
+- a next-goal segment is labelled toward the subgoal after the flown one;
+- generation with relabelling keeps the budget exact and reuses the flight's frames.
+"""
+import numpy as np
+import pytest
+
+from data_pipeline import generate, relabel
+
+CFG = generate.GenConfig(flights_per_batch=4, max_steps=400, render_chunk=32)
+TREE = 1   # a training phantom
+
+
+@pytest.fixture(scope="module")
+def flights():
+  w = generate.world("human", TREE, CFG.env)
+  fl = generate._fly_batch(w, np.random.default_rng(0), generate._fold(generate.jax.random.key(0), "t"), CFG, 0.0)
+  assert fl, "the expert finished no flight"
+  return w, fl
+
+
+def test_relabelling_a_flight_toward_its_own_plan_gives_back_its_labels(flights):
+  _, fl = flights
+  for f in fl:
+    take = len(f["action"])
+    labels = relabel._labels(f["plan"], f, take, np.full(take, -1), CFG.max_steps, CFG.env.oracle)
+    np.testing.assert_array_equal(labels["goal"], f["subgoal"])
+    np.testing.assert_array_equal(labels["action"], f["action"])
+    np.testing.assert_array_equal(labels["acceptable"], f["acceptable"])
+
+
+def test_other_target_segment_follows_the_other_route_and_disagrees_where_routes_part(flights):
+  w, fl = flights
+  f = fl[0]
+  own = f["plan"]
+  # A target in the other lung: the routes part at the carina.
+  other = next(p for t, p in sorted(w.plans.items()) if t[0] != own.target[0])
+  seg = relabel.other_target_segment(f, len(f["action"]), other, CFG.max_steps, CFG.env.oracle)
+  assert seg is not None and seg["plan"] is other
+  route = set(np.asarray(other.path.branch)[: int(other.path.count)].tolist())
+  start, n = seg["start"], len(seg["action"])
+  assert set(np.asarray(f["branch"][start:start + n]).tolist()) <= route
+  theirs = other.subgoal_positions[seg["subgoal"]]
+  flown = own.subgoal_positions[f["subgoal"][start:start + n]]
+  assert (np.linalg.norm(theirs - flown, axis=-1)[1:] > relabel.SAME_SUBGOAL_MM).all()
+  assert np.mean(seg["action"] != f["action"][start:start + n]) > 0.3
+  # The acceptable sets are the expert's: the label is in its own set, never an opposed pair.
+  assert seg["acceptable"][np.arange(n), seg["action"]].all()
+  assert not (seg["acceptable"][:, 2] & seg["acceptable"][:, 3]).any()
+
+
+def test_next_goal_segment_is_labelled_toward_the_following_subgoal(flights):
+  _, fl = flights
+  f = fl[0]
+  seg = relabel.next_goal_segment(f, len(f["action"]), CFG.max_steps, CFG.env.oracle)
+  n = len(seg["action"])
+  np.testing.assert_array_equal(seg["subgoal"], f["subgoal"][:n] + 1)
+  assert (f["subgoal"][:n] < f["plan"].num_subgoals - 1).all()
+  # Where the flight switched (its own subgoal reached), the next subgoal is still ahead: no switch there.
+  switched = f["action"][:n] == 6
+  assert switched.any() and not (seg["action"][switched] == 6).any()
+
+
+def test_generation_with_relabelling_keeps_the_budget_and_reuses_frames():
+  cfg = generate.GenConfig(flights_per_batch=4, max_steps=400, render_chunk=32, relabel_next_goal=1.0,
+                           relabel_other_targets=2)
+  eps = list(generate.demonstrations("phantom", 300, seed=5, tree_seed=TREE, cfg=cfg))
+  assert sum(len(e["action"]) for e in eps) == 300
+  flown = {e["trajectory_id"]: e for e in eps if e["source"] == "expert_demo"}
+  relabelled = [e for e in eps if e["source"] == "expert_relabel"]
+  assert relabelled
+  for e in relabelled:
+    parent = flown[e["trajectory_id"].rsplit("/relabel-", 1)[0]]
+    # Each relabelled frame is one of its flight's frames, in order.
+    first = int(np.flatnonzero((parent["observation/image"] == e["observation/image"][0]).all(axis=(1, 2, 3)))[0])
+    n = len(e["action"])
+    np.testing.assert_array_equal(parent["observation/image"][first:first + n], e["observation/image"])
+    assert e["is_first"][0] and e["is_last"][-1]
