@@ -65,3 +65,15 @@ def test_hierarchical_controller_logs_sources_and_holds_for_the_llm(small_tree):
   assert ex["triggers"].get("forward_bias", 0) >= 1
   moved = ("reactive", "preop", "llm", "critic")
   assert r.actions == sum(n for s, n in ex["sources"].items() if s in moved)
+
+
+def test_flight_report_scores_each_step_against_the_expert(small_tree):
+  from broncho_jax.eval import flight_report
+  always = lambda a: (lambda obs, goal: np.eye(7)[np.full(len(obs), a)])   # noqa: E731
+  fwd = flight_report.fly_policy(small_tree, ["RB1", "LB10"], always(Action.FORWARD), max_steps=12)
+  steps = fwd["steps"]
+  assert steps["actions"][Action.FORWARD] == steps["steps"] and steps["switch_taken"] == 0
+  assert 0.0 < steps["in_expert_set"] <= 1.0 and len(fwd["trials"]) == 2
+  spam = flight_report.fly_policy(small_tree, ["RB1"], always(Action.SWITCH), max_steps=5)["steps"]
+  # Switching from the start pose, far from every subgoal: each switch is early, none was due.
+  assert spam["switch_taken"] == spam["steps"] == spam["switch_taken_early"] and spam["switch_due"] == 0
