@@ -30,7 +30,8 @@ from tqdm import tqdm
 
 from data_pipeline import builders, corpus, generate, recorded, schema, tfds_io
 
-GENERATOR_VERSION = "2"   # bump when generation changes what a shard of the same plan contains (2: keyframe subgoals)
+GENERATOR_VERSION = "3"   # bump when generation changes what a shard of the same plan contains (2: keyframe subgoals,
+                          # 3: keyframes right after a turn)
 _DEDUP_FIELDS = ("observation/goal",)  # consecutive steps share their subgoal's view: store each view once
 
 

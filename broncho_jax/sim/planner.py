@@ -39,6 +39,8 @@ class PlanConfig:
   max_subgoal_spacing_mm: float = 0.0   # > 0: also a subgoal after this much arc length (0: never forced; a
                                         # forced subgoal that looks like the last one is a switch no one can see)
   max_flight_steps: int = 1200
+  keyframe_after_bend: bool = True  # a pose the expert advances from right after a bend can be a subgoal (False:
+                                    # only poses between two forward steps, generator version 2)
 
 
 @dataclasses.dataclass
@@ -134,10 +136,14 @@ def _subgoal_indices(scene: Scene, positions, rotations, s, acts, pos0, rot0, cf
   the list.
   """
   n = len(s)
-  # A candidate is a pose between two forward steps: settled after one, and aligned with the path (the
-  # flight's oracle chose forward again, so its heading error was inside the dead band) -- a pose where the
-  # expert would switch. Poses mid-turn at a bifurcation change the view most but are not switch poses.
-  cand = np.asarray([i for i in range(1, n - 1) if acts[i - 1] == A.Action.FORWARD and acts[i] == A.Action.FORWARD],
+  # A candidate is a pose the flight's oracle advanced from: aligned with the path (heading error inside the
+  # dead band), so the expert would switch there. Poses mid-turn at a bifurcation change the view most but are
+  # not switch poses. The pose right after the turn into a branch is one, and it is the view that shows which
+  # lumen the route takes: requiring a forward step before it as well (version 2) skipped it where the turn
+  # ends close to the branch entrance, and the next subgoal was then inside the branch (measured: the
+  # held-out phantom's left main bronchus, first seen 19 mm past the shared subgoal).
+  prev_ok = (lambda a: a != A.Action.BACKWARD) if cfg.keyframe_after_bend else (lambda a: a == A.Action.FORWARD)
+  cand = np.asarray([i for i in range(1, n - 1) if prev_ok(acts[i - 1]) and acts[i] == A.Action.FORWARD],
                     np.int64)
   idx, last_s = [], 0.0
   if cfg.keyframe_ssim > 0 and cand.size:

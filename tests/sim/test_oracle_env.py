@@ -75,7 +75,7 @@ def test_subgoals_are_visually_distinct_keyframes(small_tree, flights):
     sims = [structural_similarity(a, b, channel_axis=-1, data_range=1.0, gaussian_weights=True, sigma=1.5,
                                   use_sample_covariance=False) for a, b in zip(views[:-2], views[1:-1])]
     assert max(sims) < cfg.keyframe_ssim + 0.02, (p.target, np.round(sims, 3))  # the final pose is exempt
-    assert np.diff(p.subgoal_s).min() >= cfg.subgoal_spacing_mm - 1e-3
+    assert np.diff(p.subgoal_s[:-1]).min() >= cfg.subgoal_spacing_mm - 1e-3   # the final pose ends any list
   # Evenly spaced subgoals along the same flight include near-identical trachea views.
   even = planner.make_plan(small_tree, env.scene, "RB1", flights.plans[0].terminal_branch,
                            planner.PlanConfig(keyframe_ssim=0.0))
@@ -84,6 +84,22 @@ def test_subgoals_are_visually_distinct_keyframes(small_tree, flights):
   views = ev.subgoal_views("RB1").astype(np.float64) / 255.0
   assert structural_similarity(views[0], views[1], channel_axis=-1, data_range=1.0, gaussian_weights=True,
                                sigma=1.5, use_sample_covariance=False) > 0.9
+
+
+def test_routes_part_at_a_subgoal_still_in_the_parent_branch():
+  """Where two routes part, each plan's first subgoal of its own shows the turn into its branch from the parent
+  (a pose after the turn, before the entrance), not a view from inside the branch. Version-2 keyframes (only
+  poses between two forward steps) skipped that pose for the held-out phantom's left lung."""
+  tree = airway_gen.heldout_phantom()
+  env = env_lib.BronchoEnv(tree)
+  for cfg, all_parent in ((planner.PlanConfig(), True), (planner.PlanConfig(keyframe_after_bend=False), False)):
+    plans = [planner.make_plan(tree, env.scene, t, b, cfg) for t, b in
+             airway_gen.plan_target_branches(tree, ("RB1", "LB1+2")).items()]
+    right, left = plans
+    n = min(right.num_subgoals, left.num_subgoals)
+    split = int(np.argmax(np.linalg.norm(right.subgoal_positions[:n] - left.subgoal_positions[:n], axis=1) > 0.5))
+    firsts = (right.subgoal_generation[split], left.subgoal_generation[split])
+    assert all(g == 0 for g in firsts) == all_parent, firsts   # generation 0: the trachea
 
 
 def test_preop_priors_are_motion_actions(flights):
