@@ -45,7 +45,8 @@ def _segment(kind: str, flight: dict[str, Any], plan: planner.Plan, labels: dict
              stop: int) -> dict[str, Any]:
   """A flight-like dict (the fields `generate._flight_episode` reads) for states [start, stop)."""
   cut = slice(start, stop)
-  return {"kind": kind, "plan": plan, "start": start, "position": flight["position"][cut], "rotation": flight["rotation"][cut],
+  return {"kind": kind, "plan": plan, "start": start,
+          "position": flight["position"][cut], "rotation": flight["rotation"][cut],
           "executed": flight["executed"][cut], "contact": flight["contact"][cut],
           "action": labels["action"][cut], "acceptable": labels["acceptable"][cut],
           "subgoal": labels["goal"][cut], "generation": labels["generation"][cut]}
@@ -58,15 +59,14 @@ def next_goal_segment(flight: dict[str, Any], take: int, pad_to: int, ocfg) -> d
   stop = int(np.searchsorted(sub, plan.num_subgoals - 1))   # subgoal indices never decrease along a flight
   if stop == 0:
     return None
-  labels = _labels(plan, flight, take, sub + 1, pad_to, ocfg)
+  labels = _labels(plan, flight, stop, sub + 1, pad_to, ocfg)
   return _segment("next", flight, plan, labels, 0, stop)
 
 
 def other_target_segment(flight: dict[str, Any], take: int, other: planner.Plan, pad_to: int,
                          ocfg) -> dict[str, Any] | None:
   """The flight's states on `other`'s route, labelled toward `other`'s subgoals, from where its goal differs."""
-  route = set(np.unique(np.asarray(other.path.branch)[: int(other.path.count)]).tolist())
-  on_route = np.isin(np.asarray(flight["branch"][:take]), list(route))
+  on_route = np.isin(np.asarray(flight["branch"][:take]), list(other.route))
   stop = take if on_route.all() else int(np.argmin(on_route))   # the first state off the other route
   if stop < 2:
     return None

@@ -40,10 +40,6 @@ class TrialResult:
   extras: dict = dataclasses.field(default_factory=dict)
 
 
-def _route(tree: AirwayTree, plan) -> set[int]:
-  return set(int(b) for b in np.unique(np.asarray(plan.path.branch)[: int(plan.path.count)]))
-
-
 def _depth_in_branch(tree: AirwayTree, branch: int, position: np.ndarray) -> float:
   b = tree.branches[branch]
   return float(np.dot(position - np.asarray(b.start), b.direction))
@@ -57,7 +53,7 @@ def run_trials(tree: AirwayTree, targets: list[str], policy: Policy, *, history:
   env = env_lib.BatchedEnv(tree, cfg)
   obs = env.reset(list(targets), seed=seed, start_offset_mm=start_offset_mm, start_tilt_deg=start_tilt_deg)
   b = len(targets)
-  routes = [_route(tree, p) for p in env.plans]
+  routes = [p.route for p in env.plans]
   hist = np.repeat(obs["image"][:, None], history + 1, axis=1)   # start: the first frame repeated
   active = np.ones(b, bool)
   wrong = np.zeros(b, bool)

@@ -82,4 +82,5 @@ def switch_scores(pred, acceptable) -> dict[str, float]:
   predicted, allowed = pred == s, acc[:, s]
   tp = int((predicted & allowed).sum())
   return {"switch_precision": float(_safe_div(tp, predicted.sum())),
-          "switch_recall": float(_safe_div(tp, allowed.sum())), "switch_predicted": int(predicted.sum()), "switch_acceptable": int(allowed.sum())}
+          "switch_recall": float(_safe_div(tp, allowed.sum())),
+          "switch_predicted": int(predicted.sum()), "switch_acceptable": int(allowed.sum())}

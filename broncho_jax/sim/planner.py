@@ -61,6 +61,11 @@ class Plan:
   def num_subgoals(self) -> int:
     return len(self.subgoal_s)
 
+  @property
+  def route(self) -> set[int]:
+    """Branch ids the planned centreline passes through, trachea to terminal branch."""
+    return set(np.unique(np.asarray(self.path.branch)[: int(self.path.count)]).tolist())
+
 
 def path_arrays(tree: AirwayTree, terminal_branch: int, cfg: PlanConfig = PlanConfig()) -> oracle_lib.PathArrays:
   """The centerline from the trachea start to the terminal branch, padded to MAX_PATH_SAMPLES."""

@@ -103,10 +103,9 @@ def _relabel_episode(path, subgoal_s, num_subgoals, positions, rotations, fixed_
     pos, rot, fixed = x
     goal = jnp.where(fixed >= 0, jnp.minimum(fixed, last), j)
     out, oc2 = oracle_lib.expert_decision(path, oc, pos, rot, subgoal_s[goal], ocfg)
-    # The tracked subgoal advances when the expert would switch at it (the carry update does not depend on
-    # the subgoal, so the second decision only reads its label).
-    at_j, _ = oracle_lib.expert_decision(path, oc, pos, rot, subgoal_s[j], ocfg)
-    j2 = jnp.where((at_j.action == A.Action.SWITCH) & (j < last), j + 1, j)
+    # The tracked subgoal advances when the expert would switch at it. It is read only by tracked steps, whose
+    # decision is toward it, so one decision serves both.
+    j2 = jnp.where((out.action == A.Action.SWITCH) & (j < last), j + 1, j)
     rec = dict(action=out.action, acceptable=out.acceptable, goal=goal, generation=path.generation[oc2.progress])
     return (oc2, j2), rec
 

@@ -42,7 +42,7 @@ def test_other_target_segment_follows_the_other_route_and_disagrees_where_routes
   other = next(p for t, p in sorted(w.plans.items()) if t[0] != own.target[0])
   seg = relabel.other_target_segment(f, len(f["action"]), other, CFG.max_steps, CFG.env.oracle)
   assert seg is not None and seg["plan"] is other
-  route = set(np.asarray(other.path.branch)[: int(other.path.count)].tolist())
+  route = set(np.asarray(other.path.branch)[: int(other.path.count)].tolist())   # written out: Plan.route's reference
   start, n = seg["start"], len(seg["action"])
   assert set(np.asarray(f["branch"][start:start + n]).tolist()) <= route
   theirs = other.subgoal_positions[seg["subgoal"]]
