@@ -135,7 +135,7 @@ def policy_function(params: PS.StreamParams, kind: str, k: int = PS.MAX_TOP_K):
 
   def rebuild(w):
     rest = jax.tree_util.tree_unflatten(treedef, [w[n] for n in names])
-    return PS.StreamParams(*nnx.split(nnx.merge(graphdef, rng_state, rest)))
+    return PS.StreamParams.from_state(*nnx.split(nnx.merge(graphdef, rng_state, rest)))
 
   def step(w, state, frame, goal, goal_changed):
     p = rebuild(w)

@@ -9,7 +9,11 @@
   statistics, dropout and drop-connect; softmax cross-entropy; backward; AdamW) on random data;
 - params: parameters of the (early-fusion) network;
 - step_ms_p50_{late,early}_bf16: the same step with `stream_params(matmul_dtype=bfloat16)` (every dot's kernel
-  in bfloat16, float32 accumulation): a batch-1 step is bound by the weight bytes it streams from memory.
+  in bfloat16, float32 accumulation): a batch-1 step is bound by the weight bytes it streams from memory;
+- step_ms_p50_{late,early}_int8: `stream_params(int8_dense=True)`: the transformer, projection and MLP kernels
+  in int8 with dynamic int8 activations (torch's `quantize_dynamic` scheme), the backbones in float32;
+- int8_top1_agreement / int8_logit_max_rel_err: the int8 step against the float32 step on the same frames
+  (a randomly initialised network on random frames; the closing note of issue 4 measures a trained one).
 
 The train step timed is the shared training core's (`broncho_jax.train.state.make_train_step`), so the
 figure is what `broncho train` runs.
@@ -44,9 +48,10 @@ def _percentiles(times_s: list[float]) -> tuple[float, float]:
 
 
 def bench_stream(model: nnx.Module, steps: int = 100, warmup: int = 5, hw: tuple[int, int] = (64, 85),
-                 seed: int = 0, matmul_dtype: Any = jnp.float32) -> tuple[float, float]:
-  """(p50, p99) ms of the batch-1 streaming step with a fresh frame each call and the goal unchanged."""
-  params = policy_step.stream_params(model, matmul_dtype=matmul_dtype)
+                 seed: int = 0, **prepare: Any) -> tuple[float, float]:
+  """(p50, p99) ms of the batch-1 streaming step with a fresh frame each call and the goal unchanged;
+  `prepare` goes to `policy_step.stream_params` (matmul_dtype, int8_dense)."""
+  params = policy_step.stream_params(model, **prepare)
   state = policy_step.init_stream_state(params, 1)
   frames = np.random.default_rng(seed).random((8, 1) + hw + (3,), np.float32)
   frames = [jax.device_put(f) for f in frames]   # on device before timing: the runtime's camera path is separate
@@ -97,8 +102,25 @@ def benchmark_policy(variant: str = "paper", stream_steps: int = 100, train_step
   p50_early, p99_early = bench_stream(early, stream_steps, seed=seed)
   bf16_late, _ = bench_stream(late, stream_steps, seed=seed, matmul_dtype=jnp.bfloat16)
   bf16_early, _ = bench_stream(early, stream_steps, seed=seed, matmul_dtype=jnp.bfloat16)
+  int8_late, _ = bench_stream(late, stream_steps, seed=seed, int8_dense=True)
+  int8_early, _ = bench_stream(early, stream_steps, seed=seed, int8_dense=True)
+  agreement, rel_err = int8_agreement(late, seed=seed)
   return {"step_ms_p50_late": round(p50_late, 3), "step_ms_p99_late": round(p99_late, 3),
           "step_ms_p50_early": round(p50_early, 3), "step_ms_p99_early": round(p99_early, 3),
           "train_samples_per_s": round(bench_train(variant, batch, train_steps, seed=seed), 2) if train else None,
           "batch": batch, "params": count_params(early),
-          "step_ms_p50_late_bf16": round(bf16_late, 3), "step_ms_p50_early_bf16": round(bf16_early, 3)}
+          "step_ms_p50_late_bf16": round(bf16_late, 3), "step_ms_p50_early_bf16": round(bf16_early, 3),
+          "step_ms_p50_late_int8": round(int8_late, 3), "step_ms_p50_early_int8": round(int8_early, 3),
+          "int8_top1_agreement": round(agreement, 4), "int8_logit_max_rel_err": round(rel_err, 5)}
+
+
+def int8_agreement(model: nnx.Module, batch: int = 64, hw: tuple[int, int] = (64, 85), seed: int = 0
+                   ) -> tuple[float, float]:
+  """(top-1 agreement, max |logit difference| / max |logit|) of the int8 against the float32 forward."""
+  rng = np.random.default_rng(seed)
+  t = model.cfg.context_size + 1
+  obs = jnp.asarray(rng.random((batch, t) + hw + (3,), np.float32))
+  goal = jnp.asarray(rng.random((batch,) + hw + (3,), np.float32))
+  ref = np.asarray(policy_step.full_forward_logits(policy_step.stream_params(model), obs, goal))
+  got = np.asarray(policy_step.full_forward_logits(policy_step.stream_params(model, int8_dense=True), obs, goal))
+  return float(np.mean(ref.argmax(-1) == got.argmax(-1))), float(np.abs(got - ref).max() / np.abs(ref).max())

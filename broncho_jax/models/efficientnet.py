@@ -29,6 +29,7 @@ from typing import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from broncho_jax.models.layers import BatchNorm, Dense, init_normal, matmul
@@ -128,10 +129,27 @@ def _depthwise_bwd(stride, pads, res, dy):
   dyp = jax.lax.pad(dy, zero, ((0, 0, 0), (kh - 1, kh - 1 + extra_h, stride - 1),
                                (kw - 1, kw - 1 + extra_w, stride - 1), (0, 0, 0)))
   dx = _shift_sum(dyp, kernel[::-1, ::-1], 1)[:, pt:pt + h, pl:pl + w]
-  xp = _pad_hw(x, pads)
-  dk = jnp.stack([jnp.stack([jnp.sum(_window(xp, i, j, ho, wo, stride) * dy, axis=(0, 1, 2))
-                             for j in range(kw)]) for i in range(kh)])
+  dk = _kernel_grad(_pad_hw(x, pads), dy, kh, kw, stride)
   return dx, dk
+
+
+def _kernel_grad(xp: jax.Array, dy: jax.Array, kh: int, kw: int, stride: int) -> jax.Array:
+  """dk[i, j, c] = sum over (b, h, w) of window (i, j) of xp times dy: one multiply-reduce per tap.
+
+  A `lax.scan` over the taps, not k*k unrolled reductions: XLA:CPU materialises each strided window before
+  its reduction and runs the unrolled ones concurrently, so k*k window copies compete for the cache; one tap
+  at a time measured 3.5-5x faster (e.g. 44 -> 9 ms at (64, 16, 22, 144), k 5, stride 2).
+  """
+  b, _, _, c = xp.shape
+  ho, wo = dy.shape[1:3]
+  taps = np.stack(np.meshgrid(np.arange(kh), np.arange(kw), indexing="ij"), -1).reshape(-1, 2)
+
+  def tap(_, ij):
+    window = jax.lax.dynamic_slice(xp, (0, ij[0], ij[1], 0), (b, (ho - 1) * stride + 1, (wo - 1) * stride + 1, c))
+    return None, jnp.sum(window[:, ::stride, ::stride] * dy, axis=(0, 1, 2))
+
+  _, dk = jax.lax.scan(tap, None, jnp.asarray(taps, jnp.int32))
+  return dk.reshape(kh, kw, c)
 
 
 _depthwise.defvjp(_depthwise_fwd, _depthwise_bwd)
@@ -185,6 +203,7 @@ class ConvBN(nnx.Module):
       raise ValueError(f"unknown conv kind {kind!r}")
     self.kernel = nnx.Param(init_normal(rngs, shape, math.sqrt(2.0 / fan_out)))
     self.bias: nnx.Param | None = nnx.data(None)   # data, not static: folding assigns a Param later
+    self.kernel_transposed = False   # pointwise kernel stored (cout, cin): set only by policy_step's preparation
     self.bn: BatchNorm | None = BatchNorm(cout, bn_momentum, bn_eps)
 
   def pads(self, hw: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -197,7 +216,7 @@ class ConvBN(nnx.Module):
   def __call__(self, x: jax.Array) -> jax.Array:
     w = self.kernel[...]
     if self.kind == "pointwise":
-      y = matmul(x, w)
+      y = matmul(x, w, self.kernel_transposed)
     elif self.kind == "depthwise":
       conv = depthwise_conv_shift if self.depthwise == "shift" else depthwise_conv_grouped
       y = conv(x, w, self.stride, self.pads(x.shape[1:3]))
@@ -212,6 +231,8 @@ class ConvBN(nnx.Module):
     """Folds the BN running statistics into the kernel (scales the output-channel axis) and a bias."""
     if self.bn is None:
       return
+    if self.kernel_transposed:
+      raise ValueError("fold BatchNorm before transposing the kernel: folding scales the last (output) axis")
     bn = self.bn
     scale = bn.scale[...] * jax.lax.rsqrt(bn.var[...] + bn.epsilon)
     self.kernel = nnx.Param(self.kernel[...] * scale)   # output channels are the last axis for every kind

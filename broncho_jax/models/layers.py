@@ -6,8 +6,9 @@ paper network take ~30 s and the tiny test network ~40 s. Here initial values ar
 taken from the module's `nnx.Rngs` and placed with `jax.device_put`, which compiles nothing; under abstract
 tracing (`nnx.eval_shape`, jit) the same draws fall back to jax.random, so shapes agree everywhere.
 
-`Dense` and `pointwise` also carry the inference precision switch: a bfloat16 kernel is multiplied with bf16 inputs
-and float32 accumulation (the streaming step halves the weight bytes it streams from memory per control cycle).
+`Dense` and `pointwise` also carry the inference switches of the streaming step (policy_step.stream_params): kernels
+stored (out, in), a bfloat16 kernel (bf16 inputs, float32 accumulation), and for Dense an int8 kernel with dynamic
+int8 activations; a batch-1 control cycle is bound by the weight bytes it streams from memory.
 """
 from __future__ import annotations
 
@@ -44,11 +45,37 @@ def constant(shape: tuple[int, ...], value: float) -> jax.Array:
   return jax.device_put(np.full(shape, value, np.float32))
 
 
-def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
-  """x @ w over the last axis; a bf16 kernel takes bf16 inputs and accumulates in float32."""
+def matmul(x: jax.Array, w: jax.Array, transposed: bool = False, scale: jax.Array | None = None) -> jax.Array:
+  """x @ w over the last axis, w stored (in, out), or (out, in) when `transposed`.
+
+  - a bf16 kernel takes bf16 inputs and accumulates in float32;
+  - an int8 kernel (with `scale`, one float per output channel) is dynamic int8 quantisation as in
+    torch.ao's `quantize_dynamic`: each row of x is scaled by its own absmax to int8, the dot accumulates
+    in int32, and the result is rescaled by both scales.
+  The (out, in) layout is for inference with few rows (a batch-1 control step: 3 tokens, or the 6 pixels of
+  EfficientNet's last stage): XLA:CPU's dot for a skinny left operand streams an (out, in) kernel about 1.3x
+  (float32) to 1.6x (bfloat16) faster than an (in, out) one (`broncho bench policy` measures the step).
+  """
+  dims = (((x.ndim - 1,), (1 if transposed else 0,)), ((), ()))
+  if w.dtype == jnp.int8:
+    if scale is None:
+      raise ValueError("an int8 kernel needs its per-output-channel scale")
+    x_scale = jnp.maximum(jnp.max(jnp.abs(x), axis=-1, keepdims=True), 1e-12) / 127.0
+    xq = jnp.clip(jnp.round(x / x_scale), -127, 127).astype(jnp.int8)
+    acc = jax.lax.dot_general(xq, w, dims, preferred_element_type=jnp.int32)
+    return acc.astype(jnp.float32) * x_scale * scale
   if w.dtype == x.dtype:
-    return x @ w
-  return jnp.dot(x.astype(w.dtype), w, preferred_element_type=jnp.float32)
+    return jax.lax.dot_general(x, w, dims)
+  return jax.lax.dot_general(x.astype(w.dtype), w, dims, preferred_element_type=jnp.float32)
+
+
+def quantize_int8(w: jax.Array, transposed: bool) -> tuple[jax.Array, jax.Array]:
+  """Symmetric per-output-channel int8 kernel and its float32 scales (for `matmul`)."""
+  w = jnp.asarray(w, jnp.float32)
+  amax = jnp.max(jnp.abs(w), axis=1 if transposed else 0)
+  scale = jnp.maximum(amax, 1e-12) / 127.0
+  q = jnp.round(w / (scale[:, None] if transposed else scale[None, :]))
+  return jnp.clip(q, -127, 127).astype(jnp.int8), scale
 
 
 class Dense(nnx.Module):
@@ -59,9 +86,12 @@ class Dense(nnx.Module):
     self.in_features, self.out_features = din, dout
     self.kernel = nnx.Param(init_uniform(rngs, (din, dout), bound))
     self.bias = nnx.Param(init_uniform(rngs, (dout,), bound))
+    self.kernel_transposed = False   # (out, in) storage: set only by inference preparation (policy_step)
+    self.kernel_scale: nnx.Param | None = nnx.data(None)   # per-output-channel scales of an int8 kernel
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    return matmul(x, self.kernel[...]) + self.bias[...]
+    scale = None if self.kernel_scale is None else self.kernel_scale[...]
+    return matmul(x, self.kernel[...], self.kernel_transposed, scale) + self.bias[...]
 
 
 class LayerNorm(nnx.Module):

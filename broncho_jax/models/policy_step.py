@@ -29,7 +29,7 @@ import jax.numpy as jnp
 from flax import nnx, struct
 
 from broncho_jax.models.efficientnet import ConvBN, fold_batchnorm
-from broncho_jax.models.layers import Dense
+from broncho_jax.models.layers import Dense, quantize_int8
 from broncho_jax.models.reactive import ReactiveAgent
 
 MAX_TOP_K = 5
@@ -37,9 +37,23 @@ MAX_TOP_K = 5
 
 @struct.dataclass
 class StreamParams:
-  """A folded, eval-mode policy (ReactiveAgent, or GNM for `history_step`) as (graph definition, weights)."""
+  """A folded, eval-mode policy (ReactiveAgent, or GNM for `history_step`) as (graph definition, weights).
+
+  The weights are kept as a flat tuple of arrays (with the static tree structure beside them): a jitted call
+  then flattens a tuple in C++ instead of ~460 nnx Variables in Python, which cost ~1.4 ms per batch-1 step.
+  """
   graphdef: nnx.GraphDef = struct.field(pytree_node=False)
-  state: nnx.State
+  treedef: Any = struct.field(pytree_node=False)
+  leaves: tuple[jax.Array, ...]
+
+  @classmethod
+  def from_state(cls, graphdef: nnx.GraphDef, state: nnx.State) -> "StreamParams":
+    leaves, treedef = jax.tree_util.tree_flatten(state)
+    return cls(graphdef, treedef, tuple(leaves))
+
+  @property
+  def state(self) -> nnx.State:
+    return jax.tree_util.tree_unflatten(self.treedef, self.leaves)
 
   @property
   def model(self) -> ReactiveAgent:
@@ -53,27 +67,40 @@ class StreamState(NamedTuple):
   has_goal: jax.Array   # (B,) bool: goal_emb holds the current subgoal's embedding
 
 
-def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.float32) -> StreamParams:
+def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.float32,
+                  transpose_kernels: bool = True, int8_dense: bool = False) -> StreamParams:
   """Inference parameters for the streaming step (the model itself is left untouched).
+
+  `transpose_kernels` stores every dot's kernel (out, in) (see `layers.matmul`): a batch-1 step has 3 rows
+  in the transformer and a few pixels in the backbone's last stages, where that layout streams faster.
 
   `matmul_dtype=jnp.bfloat16` stores the kernels of every dot (1x1 convs, projections, transformer, MLP) in
   bfloat16; activations stay float32 and the dots accumulate in float32. A batch-1 step is bound by the bytes
   of weights it streams from memory (~70 MB in float32 for late fusion), so this halves most of that traffic;
   logits then differ by ~1e-2 relative from the float32 step.
+
+  `int8_dense` stores the Dense layers' kernels (transformer, projections, MLP head; nothing in the backbones)
+  in int8 with per-output-channel scales and quantises their inputs per row at run time (`layers.matmul`):
+  a quarter of the float32 bytes; `broncho bench policy` reports the step and its agreement with float32.
   """
   prepared = fold_batchnorm(model) if fold else nnx.clone(model)
   prepared.eval()
-  if jnp.dtype(matmul_dtype) != jnp.float32:
-    cast_matmul_kernels(prepared, matmul_dtype)
-  graphdef, state = nnx.split(prepared)
-  return StreamParams(graphdef, state)
+  for path, module in _dot_modules(prepared):
+    w = module.kernel[...].astype(matmul_dtype)
+    if transpose_kernels and not module.kernel_transposed:
+      w, module.kernel_transposed = w.T, True
+    if int8_dense and isinstance(module, Dense) and not any(str(p).endswith("encoder") for p in path):
+      w, scale = quantize_int8(w, module.kernel_transposed)
+      module.kernel_scale = nnx.Param(scale)
+    module.kernel = nnx.Param(w)
+  return StreamParams.from_state(*nnx.split(prepared))
 
 
-def cast_matmul_kernels(model: nnx.Module, dtype: Any) -> None:
-  """Casts (in place) the kernels that feed dots: Dense layers and pointwise convs; depthwise/stem stay float32."""
-  for _, module in nnx.iter_modules(model):
-    if isinstance(module, Dense) or (isinstance(module, ConvBN) and module.kind == "pointwise"):
-      module.kernel.set_value(module.kernel[...].astype(dtype))
+def _dot_modules(model: nnx.Module) -> list[tuple[tuple, nnx.Module]]:
+  """(path, module) of the modules whose kernels feed dots: Dense layers and pointwise convs (depthwise and the
+  stem do not). Dense layers inside a backbone (squeeze-excite) sit under an `*encoder` path."""
+  return [(path, m) for path, m in nnx.iter_modules(model)
+          if isinstance(m, Dense) or (isinstance(m, ConvBN) and m.kind == "pointwise")]
 
 
 def init_stream_state(params: StreamParams, batch_size: int = 1) -> StreamState:

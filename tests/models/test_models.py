@@ -15,7 +15,7 @@ from broncho_jax.actions import NUM_ACTIONS
 from broncho_jax.models import efficientnet as E
 from broncho_jax.models import policy_step as PS
 from broncho_jax.models import torch_import as TI
-from broncho_jax.models.layers import BatchNorm
+from broncho_jax.models.layers import BatchNorm, matmul, quantize_int8
 from broncho_jax.models.gnm import GNM, build_policy, gnm_config
 from broncho_jax.models.reactive import ActionHead, ReactiveAgent, ReactiveConfig, count_params, reactive_config
 
@@ -175,6 +175,39 @@ def test_batchnorm_folding_keeps_inference_outputs():
   assert not any(isinstance(m, BatchNorm) for _, m in nnx.iter_modules(folded))
   x = _images(0, (2, 15, 21, 3))
   np.testing.assert_allclose(_run(folded, x), _run(net, x), rtol=1e-4, atol=1e-5)
+
+
+def test_int8_matmul_is_within_its_quantisation_error_of_the_float_product():
+  """Dynamic int8 (per-row activations, per-output-channel weights) against numpy's float64 product: each
+  output may err by at most the two rounding steps, |x| @ |w| / 127 in total; both kernel layouts agree."""
+  rng = np.random.default_rng(0)
+  x = rng.standard_normal((5, 64)).astype(np.float32)
+  w = rng.standard_normal((64, 48)).astype(np.float32)
+  exact = x.astype(np.float64) @ w.astype(np.float64)
+  bound = np.abs(x).astype(np.float64) @ np.abs(w) / 127.0
+  q, scale = quantize_int8(jnp.asarray(w), transposed=False)
+  got = np.asarray(matmul(jnp.asarray(x), q, False, scale))
+  assert np.all(np.abs(got - exact) <= bound) and np.abs(got - exact).max() < 0.05 * np.abs(exact).max()
+  qt, scale_t = quantize_int8(jnp.asarray(w.T), transposed=True)
+  np.testing.assert_array_equal(np.asarray(qt), np.asarray(q).T)
+  np.testing.assert_allclose(np.asarray(matmul(jnp.asarray(x), qt, True, scale_t)), got, rtol=1e-6, atol=1e-6)
+  with pytest.raises(ValueError, match="scale"):
+    matmul(jnp.asarray(x), q)
+
+
+def test_int8_stream_step_tracks_the_float_step_and_leaves_the_backbones_float():
+  model = _tiny("late")
+  exact, quant = PS.stream_params(model), PS.stream_params(model, int8_dense=True)
+  dense_kernels = {path[-2]: v.dtype for path, v in nnx.to_flat_state(quant.state) if path[-1] == "kernel"}
+  int8 = [p for p, v in nnx.to_flat_state(quant.state) if p[-1] == "kernel" and v.dtype == jnp.int8]
+  assert int8 and not any(str(p[0]).endswith("encoder") for p in int8) and dense_kernels
+  frames, goal = _images(0, (2, H, W, 3)), _images(1, (2, H, W, 3))
+  outs = []
+  for params in (exact, quant):
+    state = PS.init_stream_state(params, batch_size=2)
+    logits, _, _ = PS.stream_step(params, state, frames, goal, jnp.ones((2,), bool))
+    outs.append(np.asarray(logits))
+  assert np.abs(outs[1] - outs[0]).max() < 0.05 * np.abs(outs[0]).max()
 
 
 # ------------------------------------------------------------------ streaming step
