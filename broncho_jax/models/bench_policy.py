@@ -5,6 +5,7 @@
    "train_samples_per_s", "batch", "params"}
 - step_ms_*: the streaming control step (policy_step.stream_step) at batch 1 in steady state: a new frame every
   call, the goal unchanged (late fusion: its embedding cached, one backbone pass; early fusion: two passes);
+  all step variants run round-robin in chunks of 10 calls (`bench_streams`), so their ratios are comparable;
 - train_samples_per_s: a full jitted train step at `batch` (forward in training mode with BatchNorm batch
   statistics, dropout and drop-connect; softmax cross-entropy; backward; AdamW) on random data;
 - params: parameters of the (early-fusion) network;
@@ -47,25 +48,43 @@ def _percentiles(times_s: list[float]) -> tuple[float, float]:
   return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
 
 
-def bench_stream(model: nnx.Module, steps: int = 100, warmup: int = 5, hw: tuple[int, int] = (64, 85),
-                 seed: int = 0, **prepare: Any) -> tuple[float, float]:
-  """(p50, p99) ms of the batch-1 streaming step with a fresh frame each call and the goal unchanged;
-  `prepare` goes to `policy_step.stream_params` (matmul_dtype, int8_dense)."""
-  params = policy_step.stream_params(model, **prepare)
-  state = policy_step.init_stream_state(params, 1)
+class _StreamCase:
+  """One prepared streaming step (a model and its `stream_params` options) and the times it has run."""
+
+  def __init__(self, model: nnx.Module, frames: list[jax.Array], **prepare: Any):
+    self.params = policy_step.stream_params(model, **prepare)
+    self.frames, self.goal, self.times, self.calls = frames, frames[0], [], 0
+    state = policy_step.init_stream_state(self.params, 1)
+    _, _, self.state = policy_step.stream_step(self.params, state, frames[0], self.goal, jnp.ones((1,), bool))
+    self.same = jnp.zeros((1,), bool)
+
+  def run(self, steps: int, record: bool = True) -> None:
+    for _ in range(steps):
+      frame = self.frames[self.calls % len(self.frames)]
+      self.calls += 1
+      t0 = time.perf_counter()
+      logits, topk, self.state = policy_step.stream_step(self.params, self.state, frame, self.goal, self.same)
+      jax.block_until_ready((logits, topk))
+      if record:
+        self.times.append(time.perf_counter() - t0)
+
+
+def bench_streams(cases: dict[str, tuple[nnx.Module, dict]], steps: int = 100, warmup: int = 5,
+                  hw: tuple[int, int] = (64, 85), seed: int = 0, chunk: int = 10) -> dict[str, tuple[float, float]]:
+  """{name: (p50, p99) ms} of batch-1 streaming steps, a fresh frame each call and the goal unchanged.
+
+  `cases` maps a name to (model, `stream_params` options). The cases run round-robin in chunks of `chunk`
+  steps, so a slow spell of a shared machine falls on all of them alike and their ratios stay comparable.
+  """
   frames = np.random.default_rng(seed).random((8, 1) + hw + (3,), np.float32)
   frames = [jax.device_put(f) for f in frames]   # on device before timing: the runtime's camera path is separate
-  goal = frames[0]
-  changed, same = jnp.ones((1,), bool), jnp.zeros((1,), bool)
-  _, _, state = policy_step.stream_step(params, state, frames[0], goal, changed)
-  times = []
-  for i in range(warmup + steps):
-    t0 = time.perf_counter()
-    logits, topk, state = policy_step.stream_step(params, state, frames[i % len(frames)], goal, same)
-    jax.block_until_ready((logits, topk))
-    if i >= warmup:
-      times.append(time.perf_counter() - t0)
-  return _percentiles(times)
+  runs = {name: _StreamCase(model, frames, **prepare) for name, (model, prepare) in cases.items()}
+  for case in runs.values():
+    case.run(warmup, record=False)
+  for _ in range(-(-steps // chunk)):
+    for case in runs.values():
+      case.run(chunk)
+  return {name: _percentiles(case.times[:steps]) for name, case in runs.items()}
 
 
 def bench_train(variant: str = "paper", batch: int = 32, steps: int = 5, warmup: int = 2, seed: int = 0,
@@ -98,12 +117,14 @@ def benchmark_policy(variant: str = "paper", stream_steps: int = 100, train_step
   """The reactive agent's benchmark JSON (see the module docstring). `train=False` skips the train step."""
   late = build_policy("reactive", variant, seed=seed, fusion="late")
   early = build_policy("reactive", variant, seed=seed, fusion="early")
-  p50_late, p99_late = bench_stream(late, stream_steps, seed=seed)
-  p50_early, p99_early = bench_stream(early, stream_steps, seed=seed)
-  bf16_late, _ = bench_stream(late, stream_steps, seed=seed, matmul_dtype=jnp.bfloat16)
-  bf16_early, _ = bench_stream(early, stream_steps, seed=seed, matmul_dtype=jnp.bfloat16)
-  int8_late, _ = bench_stream(late, stream_steps, seed=seed, int8_dense=True)
-  int8_early, _ = bench_stream(early, stream_steps, seed=seed, int8_dense=True)
+  t = bench_streams({"late": (late, {}), "early": (early, {}),
+                     "late_bf16": (late, {"matmul_dtype": jnp.bfloat16}),
+                     "early_bf16": (early, {"matmul_dtype": jnp.bfloat16}),
+                     "late_int8": (late, {"int8_dense": True}), "early_int8": (early, {"int8_dense": True})},
+                    stream_steps, seed=seed)
+  (p50_late, p99_late), (p50_early, p99_early) = t["late"], t["early"]
+  bf16_late, bf16_early = t["late_bf16"][0], t["early_bf16"][0]
+  int8_late, int8_early = t["late_int8"][0], t["early_int8"][0]
   agreement, rel_err = int8_agreement(late, seed=seed)
   return {"step_ms_p50_late": round(p50_late, 3), "step_ms_p99_late": round(p99_late, 3),
           "step_ms_p50_early": round(p50_early, 3), "step_ms_p99_early": round(p99_early, 3),
