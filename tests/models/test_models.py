@@ -198,9 +198,9 @@ def test_int8_matmul_is_within_its_quantisation_error_of_the_float_product():
 def test_int8_stream_step_tracks_the_float_step_and_leaves_the_backbones_float():
   model = _tiny("late")
   exact, quant = PS.stream_params(model), PS.stream_params(model, int8_dense=True)
-  dense_kernels = {path[-2]: v.dtype for path, v in nnx.to_flat_state(quant.state) if path[-1] == "kernel"}
   int8 = [p for p, v in nnx.to_flat_state(quant.state) if p[-1] == "kernel" and v.dtype == jnp.int8]
-  assert int8 and not any(str(p[0]).endswith("encoder") for p in int8) and dense_kernels
+  assert int8 and not any(str(p[0]).endswith("encoder") for p in int8)
+  assert {str(p[0]) for p in int8} == {"obs_proj", "goal_proj", "head"}   # every Dense outside the backbones
   frames, goal = _images(0, (2, H, W, 3)), _images(1, (2, H, W, 3))
   outs = []
   for params in (exact, quant):
