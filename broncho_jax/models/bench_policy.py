@@ -11,8 +11,9 @@
 - params: parameters of the (early-fusion) network;
 - step_ms_p50_{late,early}_bf16: the same step with `stream_params(matmul_dtype=bfloat16)` (every dot's kernel
   in bfloat16, float32 accumulation): a batch-1 step is bound by the weight bytes it streams from memory;
-- step_ms_p50_{late,early}_int8: `stream_params(int8_dense=True)`: the transformer, projection and MLP kernels
-  in int8 with dynamic int8 activations (torch's `quantize_dynamic` scheme), the backbones in float32;
+- step_ms_p50_{late,early}_int8: `stream_params(**policy_step.INT8_STEP)`: the transformer, projection and MLP
+  kernels and the backbones' wide pointwise convs (stage 4 on) in int8 with dynamic int8 activations (torch's
+  `quantize_dynamic` scheme); depthwise convs, stems and squeeze-excite in float32;
 - int8_top1_agreement / int8_logit_max_rel_err: the int8 step against the float32 step on the same frames
   (a randomly initialised network on random frames; the closing note of issue 4 measures a trained one).
 
@@ -120,7 +121,7 @@ def benchmark_policy(variant: str = "paper", stream_steps: int = 100, train_step
   t = bench_streams({"late": (late, {}), "early": (early, {}),
                      "late_bf16": (late, {"matmul_dtype": jnp.bfloat16}),
                      "early_bf16": (early, {"matmul_dtype": jnp.bfloat16}),
-                     "late_int8": (late, {"int8_dense": True}), "early_int8": (early, {"int8_dense": True})},
+                     "late_int8": (late, policy_step.INT8_STEP), "early_int8": (early, policy_step.INT8_STEP)},
                     stream_steps, seed=seed)
   (p50_late, p99_late), (p50_early, p99_early) = t["late"], t["early"]
   bf16_late, bf16_early = t["late_bf16"][0], t["early_bf16"][0]
@@ -143,5 +144,6 @@ def int8_agreement(model: nnx.Module, batch: int = 64, hw: tuple[int, int] = (64
   obs = jnp.asarray(rng.random((batch, t) + hw + (3,), np.float32))
   goal = jnp.asarray(rng.random((batch,) + hw + (3,), np.float32))
   ref = np.asarray(policy_step.full_forward_logits(policy_step.stream_params(model), obs, goal))
-  got = np.asarray(policy_step.full_forward_logits(policy_step.stream_params(model, int8_dense=True), obs, goal))
+  quant = policy_step.stream_params(model, **policy_step.INT8_STEP)
+  got = np.asarray(policy_step.full_forward_logits(quant, obs, goal))
   return float(np.mean(ref.argmax(-1) == got.argmax(-1))), float(np.abs(got - ref).max() / np.abs(ref).max())

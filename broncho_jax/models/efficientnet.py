@@ -204,6 +204,7 @@ class ConvBN(nnx.Module):
     self.kernel = nnx.Param(init_normal(rngs, shape, math.sqrt(2.0 / fan_out)))
     self.bias: nnx.Param | None = nnx.data(None)   # data, not static: folding assigns a Param later
     self.kernel_transposed = False   # pointwise kernel stored (cout, cin): set only by policy_step's preparation
+    self.kernel_scale: nnx.Param | None = nnx.data(None)   # per-output-channel scales of an int8 pointwise kernel
     self.bn: BatchNorm | None = BatchNorm(cout, bn_momentum, bn_eps)
 
   def pads(self, hw: tuple[int, int]) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -216,7 +217,7 @@ class ConvBN(nnx.Module):
   def __call__(self, x: jax.Array) -> jax.Array:
     w = self.kernel[...]
     if self.kind == "pointwise":
-      y = matmul(x, w, self.kernel_transposed)
+      y = matmul(x, w, self.kernel_transposed, None if self.kernel_scale is None else self.kernel_scale[...])
     elif self.kind == "depthwise":
       conv = depthwise_conv_shift if self.depthwise == "shift" else depthwise_conv_grouped
       y = conv(x, w, self.stride, self.pads(x.shape[1:3]))

@@ -62,7 +62,14 @@ def matmul(x: jax.Array, w: jax.Array, transposed: bool = False, scale: jax.Arra
       raise ValueError("an int8 kernel needs its per-output-channel scale")
     x_scale = jnp.maximum(jnp.max(jnp.abs(x), axis=-1, keepdims=True), 1e-12) / 127.0
     xq = jnp.clip(jnp.round(x / x_scale), -127, 127).astype(jnp.int8)
-    acc = jax.lax.dot_general(xq, w, dims, preferred_element_type=jnp.int32)
+    if math.prod(x.shape[:-1]) == 1:
+      # XLA:CPU has no int8 matrix-vector dot: with one row it widens the whole kernel to int32 first (~2x
+      # slower than float32). A zero second row keeps the native int8 dot.
+      xq = jnp.pad(xq.reshape(1, -1), ((0, 1), (0, 0)))
+      acc = jax.lax.dot_general(xq, w, (((1,), dims[0][1]), ((), ())), preferred_element_type=jnp.int32)
+      acc = acc[:1].reshape(x.shape[:-1] + acc.shape[-1:])
+    else:
+      acc = jax.lax.dot_general(xq, w, dims, preferred_element_type=jnp.int32)
     return acc.astype(jnp.float32) * x_scale * scale
   if w.dtype == x.dtype:
     return jax.lax.dot_general(x, w, dims)

@@ -26,6 +26,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx, struct
 
 from broncho_jax.models.efficientnet import ConvBN, fold_batchnorm
@@ -33,27 +34,62 @@ from broncho_jax.models.layers import Dense, quantize_int8
 from broncho_jax.models.reactive import ReactiveAgent
 
 MAX_TOP_K = 5
+# The pointwise convs that go int8 in the bench's int8 step: in B0 those with >= 16384 weights are stage 4 on
+# (80 -> 480 and wider), which at control-frame size (64x85) run on <= 24 pixels, so their cost is the kernel
+# bytes read. The narrower early ones run on hundreds of pixels (compute, not bytes) and stay float32; making
+# them int8 too bought no speed and tripled the logit error on the trained `small` agent (0.9% -> 2.9%).
+INT8_POINTWISE_MIN = 16384
+INT8_STEP = {"int8_dense": True, "int8_pointwise_min": INT8_POINTWISE_MIN}
 
 
 @struct.dataclass
 class StreamParams:
   """A folded, eval-mode policy (ReactiveAgent, or GNM for `history_step`) as (graph definition, weights).
 
-  The weights are kept as a flat tuple of arrays (with the static tree structure beside them): a jitted call
-  then flattens a tuple in C++ instead of ~460 nnx Variables in Python, which cost ~1.4 ms per batch-1 step.
+  A jitted call pays ~0.7 us per argument buffer, and the state has ~490 leaves, most of them small: biases,
+  BatchNorm-folded shifts, LayerNorm parameters, int8 scales and the dropout RNG streams (~1.4 ms per batch-1 step
+  when they were flattened as nnx Variables in Python, ~0.35 ms as a flat tuple). So the kernels (2-D and up)
+  stay separate arrays in `leaves`, and every 0-D/1-D leaf is packed into one vector per dtype in `packed`
+  (RNG keys as their raw key data); `layout` (static) says where each leaf goes back.
   """
   graphdef: nnx.GraphDef = struct.field(pytree_node=False)
   treedef: Any = struct.field(pytree_node=False)
+  layout: tuple = struct.field(pytree_node=False)   # per leaf: ("leaf", i) | (dtype, offset, shape, key_impl)
   leaves: tuple[jax.Array, ...]
+  packed: dict[str, jax.Array]
 
   @classmethod
   def from_state(cls, graphdef: nnx.GraphDef, state: nnx.State) -> "StreamParams":
-    leaves, treedef = jax.tree_util.tree_flatten(state)
-    return cls(graphdef, treedef, tuple(leaves))
+    flat, treedef = jax.tree_util.tree_flatten(state)
+    leaves, layout, pieces = [], [], {}
+    for x in flat:
+      x = jnp.asarray(x)
+      if x.ndim >= 2:
+        layout.append(("leaf", len(leaves)))
+        leaves.append(x)
+        continue
+      impl = None
+      if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+        impl, x = str(jax.random.key_impl(x)), jax.random.key_data(x)
+      parts = pieces.setdefault(x.dtype.name, [])
+      offset = sum(int(p.size) for p in parts)
+      layout.append((x.dtype.name, offset, tuple(x.shape), impl))
+      parts.append(x.reshape(-1))
+    packed = {k: jnp.concatenate(v) for k, v in pieces.items()}
+    return cls(graphdef, treedef, tuple(layout), tuple(leaves), packed)
 
   @property
   def state(self) -> nnx.State:
-    return jax.tree_util.tree_unflatten(self.treedef, self.leaves)
+    flat = []
+    for entry in self.layout:
+      if entry[0] == "leaf":
+        flat.append(self.leaves[entry[1]])
+        continue
+      dtype, offset, shape, impl = entry
+      size = int(np.prod(shape, dtype=np.int64))
+      x = self.packed[dtype][offset:offset + size].reshape(shape)
+      flat.append(x if impl is None else jax.random.wrap_key_data(x, impl=impl))
+    return jax.tree_util.tree_unflatten(self.treedef, flat)
 
   @property
   def model(self) -> ReactiveAgent:
@@ -68,7 +104,8 @@ class StreamState(NamedTuple):
 
 
 def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.float32,
-                  transpose_kernels: bool = True, int8_dense: bool = False) -> StreamParams:
+                  transpose_kernels: bool = True, int8_dense: bool = False,
+                  int8_pointwise_min: int | None = None) -> StreamParams:
   """Inference parameters for the streaming step (the model itself is left untouched).
 
   `transpose_kernels` stores every dot's kernel (out, in) (see `layers.matmul`): a batch-1 step has 3 rows
@@ -82,6 +119,8 @@ def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.
   `int8_dense` stores the Dense layers' kernels (transformer, projections, MLP head; nothing in the backbones)
   in int8 with per-output-channel scales and quantises their inputs per row at run time (`layers.matmul`):
   a quarter of the float32 bytes; `broncho bench policy` reports the step and its agreement with float32.
+  `int8_pointwise_min` does the same for the backbones' pointwise convs with at least that many weights
+  (`INT8_POINTWISE_MIN` is the bench's choice); depthwise convs, the stem and squeeze-excite stay float32.
   """
   prepared = fold_batchnorm(model) if fold else nnx.clone(model)
   prepared.eval()
@@ -89,7 +128,9 @@ def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.
     w = module.kernel[...].astype(matmul_dtype)
     if transpose_kernels and not module.kernel_transposed:
       w, module.kernel_transposed = w.T, True
-    if int8_dense and isinstance(module, Dense) and not any(str(p).endswith("encoder") for p in path):
+    big_pointwise = (int8_pointwise_min is not None and isinstance(module, ConvBN)
+                     and w.size >= int8_pointwise_min)
+    if big_pointwise or (int8_dense and isinstance(module, Dense) and not any(str(p).endswith("encoder") for p in path)):
       w, scale = quantize_int8(w, module.kernel_transposed)
       module.kernel_scale = nnx.Param(scale)
     module.kernel = nnx.Param(w)

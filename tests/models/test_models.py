@@ -15,7 +15,7 @@ from broncho_jax.actions import NUM_ACTIONS
 from broncho_jax.models import efficientnet as E
 from broncho_jax.models import policy_step as PS
 from broncho_jax.models import torch_import as TI
-from broncho_jax.models.layers import BatchNorm, matmul, quantize_int8
+from broncho_jax.models.layers import BatchNorm, Dense, matmul, quantize_int8
 from broncho_jax.models.gnm import GNM, build_policy, gnm_config
 from broncho_jax.models.reactive import ActionHead, ReactiveAgent, ReactiveConfig, count_params, reactive_config
 
@@ -208,6 +208,39 @@ def test_int8_stream_step_tracks_the_float_step_and_leaves_the_backbones_float()
     logits, _, _ = PS.stream_step(params, state, frames, goal, jnp.ones((2,), bool))
     outs.append(np.asarray(logits))
   assert np.abs(outs[1] - outs[0]).max() < 0.05 * np.abs(outs[0]).max()
+
+
+def test_int8_pointwise_option_quantises_exactly_the_wide_pointwise_convs():
+  model = _tiny("early")
+  exact = PS.stream_params(model)
+  sizes = sorted({int(m.kernel[...].size) for _, m in nnx.iter_modules(exact.model)
+                  if isinstance(m, E.ConvBN) and m.kind == "pointwise"})
+  cut = sizes[len(sizes) // 2]   # half the widths below the threshold, half at or above it
+  quant = PS.stream_params(model, int8_pointwise_min=cut)
+  for path, m in nnx.iter_modules(quant.model):
+    if isinstance(m, E.ConvBN):
+      wide = m.kind == "pointwise" and m.kernel[...].size >= cut
+      assert (m.kernel[...].dtype == jnp.int8) == wide, path
+      assert (m.kernel_scale is not None) == wide, path
+    elif isinstance(m, Dense):
+      assert m.kernel[...].dtype == jnp.float32, path   # int8_dense is off: the Dense layers stay float
+  frames, goal = _images(0, (2, H, W, 3)), _images(1, (2, H, W, 3))
+  outs = []
+  for params in (exact, quant):
+    logits, _, _ = PS.stream_step(params, PS.init_stream_state(params, 2), frames, goal, jnp.ones((2,), bool))
+    outs.append(np.asarray(logits))
+  assert 0 < np.abs(outs[1] - outs[0]).max() < 0.05 * np.abs(outs[0]).max()
+
+
+def test_int8_matvec_with_one_row_equals_the_same_row_in_a_batch():
+  """One row takes a padded path (XLA:CPU has no int8 matrix-vector dot); it must give that row's result."""
+  rng = np.random.default_rng(1)
+  x = jnp.asarray(rng.standard_normal((4, 96)).astype(np.float32))
+  q, scale = quantize_int8(jnp.asarray(rng.standard_normal((40, 96)).astype(np.float32)), transposed=True)
+  batch = np.asarray(matmul(x, q, True, scale))
+  for i in range(4):
+    np.testing.assert_allclose(np.asarray(matmul(x[i:i + 1], q, True, scale)), batch[i:i + 1], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(matmul(x[i], q, True, scale)), batch[i], rtol=1e-6)
 
 
 # ------------------------------------------------------------------ streaming step
