@@ -18,11 +18,12 @@ demo: $(BIN)/.installed
 	$(BIN)/broncho demo
 
 # CPU test suite (CI runs exactly this). Heavy tests are marked `slow` and run with `make test-all`.
+# The tests run on the allocator `broncho` uses (mimalloc preloaded, see broncho_jax/allocator.py).
 test: $(BIN)/.installed
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m broncho_jax.allocator $(BIN)/python -m pytest -q -m "not slow"
 
 test-all: $(BIN)/.installed
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m broncho_jax.allocator $(BIN)/python -m pytest -q
 
 clean:
 	rm -rf $(VENV) .pytest_cache

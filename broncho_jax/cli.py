@@ -247,6 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+  if argv is None:   # a real command line (not a call from Python): run on mimalloc, see allocator.py
+    from broncho_jax import allocator
+    allocator.reexec_with_allocator("broncho_jax.cli", sys.argv[1:])
   parser = build_parser()
   args, unknown = parser.parse_known_args(argv)
   # `--config.x.y=v` overrides belong to `train` only; anything else unknown is an error as usual.

@@ -17,6 +17,9 @@
 - int8_top1_agreement / int8_logit_max_rel_err: the int8 step against the float32 step on the same frames
   (a randomly initialised network on random frames; the closing note of issue 4 measures a trained one).
 
+- allocator: the process's memory allocator (`broncho` preloads mimalloc, see broncho_jax/allocator.py; under
+  glibc the train step spends ~40% of its time in page faults).
+
 The train step timed is the shared training core's (`broncho_jax.train.state.make_train_step`), so the
 figure is what `broncho train` runs.
 """
@@ -31,6 +34,7 @@ import numpy as np
 import optax
 from flax import nnx
 
+from broncho_jax import allocator
 from broncho_jax.models import policy_step
 from broncho_jax.models.gnm import build_policy
 from broncho_jax.models.reactive import count_params
@@ -133,7 +137,8 @@ def benchmark_policy(variant: str = "paper", stream_steps: int = 100, train_step
           "batch": batch, "params": count_params(early),
           "step_ms_p50_late_bf16": round(bf16_late, 3), "step_ms_p50_early_bf16": round(bf16_early, 3),
           "step_ms_p50_late_int8": round(int8_late, 3), "step_ms_p50_early_int8": round(int8_early, 3),
-          "int8_top1_agreement": round(agreement, 4), "int8_logit_max_rel_err": round(rel_err, 5)}
+          "int8_top1_agreement": round(agreement, 4), "int8_logit_max_rel_err": round(rel_err, 5),
+          "allocator": allocator.current()}
 
 
 def int8_agreement(model: nnx.Module, batch: int = 64, hw: tuple[int, int] = (64, 85), seed: int = 0
