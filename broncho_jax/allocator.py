@@ -40,11 +40,12 @@ def mimalloc_path() -> str | None:
   return None
 
 
-def current() -> str:
-  """The allocator this process runs on: "mimalloc", "glibc-hugetlb" or "glibc"."""
-  if "mimalloc" in os.environ.get("LD_PRELOAD", ""):
+def current(env: dict[str, str] | None = None) -> str:
+  """The allocator a process with `env` (default: this one) runs on: "mimalloc", "glibc-hugetlb" or "glibc"."""
+  env = os.environ if env is None else env
+  if "mimalloc" in env.get("LD_PRELOAD", ""):
     return "mimalloc"
-  if HUGETLB_TUNABLE in os.environ.get("GLIBC_TUNABLES", ""):
+  if HUGETLB_TUNABLE in env.get("GLIBC_TUNABLES", ""):
     return "glibc-hugetlb"
   return "glibc"
 
@@ -55,7 +56,7 @@ def allocator_env(env: dict[str, str] | None = None) -> dict[str, str] | None:
   env = dict(os.environ if env is None else env)
   if env.get(ENV_CHOICE, "mimalloc") == "system" or env.get(ENV_ACTIVE) or not sys.platform.startswith("linux"):
     return None
-  if current() != "glibc":
+  if current(env) != "glibc":
     return None
   env[ENV_ACTIVE] = "1"
   lib = mimalloc_path()

@@ -128,9 +128,10 @@ def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.
     w = module.kernel[...].astype(matmul_dtype)
     if transpose_kernels and not module.kernel_transposed:
       w, module.kernel_transposed = w.T, True
-    big_pointwise = (int8_pointwise_min is not None and isinstance(module, ConvBN)
-                     and w.size >= int8_pointwise_min)
-    if big_pointwise or (int8_dense and isinstance(module, Dense) and not any(str(p).endswith("encoder") for p in path)):
+    wide_pointwise = (int8_pointwise_min is not None and isinstance(module, ConvBN)
+                      and w.size >= int8_pointwise_min)
+    head_dense = isinstance(module, Dense) and not any(str(p).endswith("encoder") for p in path)
+    if wide_pointwise or (int8_dense and head_dense):
       w, scale = quantize_int8(w, module.kernel_transposed)
       module.kernel_scale = nnx.Param(scale)
     module.kernel = nnx.Param(w)
