@@ -75,7 +75,11 @@ def reexec_with_allocator(module: str, argv: list[str]) -> None:
     return
   sys.stdout.flush()
   sys.stderr.flush()
-  os.execve(sys.executable, [sys.executable, "-m", module, *argv], env)
+  try:
+    os.execve(sys.executable, [sys.executable, "-m", module, *argv], env)
+  except OSError as e:   # e.g. an interpreter that cannot be re-run: carry on, slower, on glibc
+    print(f"broncho: could not re-execute with {env.get('LD_PRELOAD') or env.get('GLIBC_TUNABLES')} ({e}); "
+          "running on the system allocator", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
