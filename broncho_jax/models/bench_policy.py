@@ -15,8 +15,7 @@
   kernels and the backbones' wide pointwise convs (stage 4 on) in int8 with dynamic int8 activations (torch's
   `quantize_dynamic` scheme); depthwise convs, stems and squeeze-excite in float32;
 - int8_top1_agreement / int8_logit_max_rel_err: the int8 step against the float32 step on the same frames
-  (a randomly initialised network on random frames; the closing note of issue 4 measures a trained one).
-
+  (a randomly initialised network on random frames; the closing note of issue 4 measures a trained one);
 - allocator: the process's memory allocator (`broncho` preloads mimalloc, see broncho_jax/allocator.py; under
   glibc the train step spends ~40% of its time in page faults).
 

@@ -61,7 +61,7 @@ class StreamParams:
   @classmethod
   def from_state(cls, graphdef: nnx.GraphDef, state: nnx.State) -> "StreamParams":
     flat, treedef = jax.tree_util.tree_flatten(state)
-    leaves, layout, pieces = [], [], {}
+    leaves, layout, pieces, sizes = [], [], {}, {}
     for x in flat:
       x = jnp.asarray(x)
       if x.ndim >= 2:
@@ -71,10 +71,10 @@ class StreamParams:
       impl = None
       if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
         impl, x = str(jax.random.key_impl(x)), jax.random.key_data(x)
-      parts = pieces.setdefault(x.dtype.name, [])
-      offset = sum(int(p.size) for p in parts)
+      offset = sizes.get(x.dtype.name, 0)
       layout.append((x.dtype.name, offset, tuple(x.shape), impl))
-      parts.append(x.reshape(-1))
+      pieces.setdefault(x.dtype.name, []).append(x.reshape(-1))
+      sizes[x.dtype.name] = offset + int(x.size)
     packed = {k: jnp.concatenate(v) for k, v in pieces.items()}
     return cls(graphdef, treedef, tuple(layout), tuple(leaves), packed)
 
