@@ -64,6 +64,9 @@ def _cmd_bench(args) -> int:
   elif args.what == "policy":
     from broncho_jax.models import bench_policy
     result = bench_policy.benchmark_policy()
+  elif args.what == "runtime":
+    from broncho_jax import bench_runtime
+    result = bench_runtime.benchmark_runtime([b for b in args.bundle.split(",") if b], steps=args.steps)
   elif args.what == "data":
     from broncho_jax import bench
     result = bench.data_benchmark()
@@ -114,7 +117,8 @@ def _cmd_export(args) -> int:
     args.include_critic = True
   batch = "b" if args.batch == "b" else int(args.batch)
   manifest = export.export_bundle(args.workdir, args.out, platforms=tuple(args.platforms.split(",")),
-                                  batch_size=batch, overwrite=args.overwrite, include_critic=args.include_critic)
+                                  batch_size=batch, overwrite=args.overwrite, include_critic=args.include_critic,
+                                  quantize=args.quantize)
   _emit(json.dumps({"bundle": args.out, "files": sorted(manifest.get("files", {})),
                     "format_version": manifest.get("format_version")}))
   return 0
@@ -196,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
   ex.add_argument("--platforms", default="cpu", help="comma-separated jax.export platforms, e.g. cpu,cuda")
   ex.add_argument("--batch", default="1", help="batch size of the exported step, or 'b' for a symbolic batch")
   ex.add_argument("--overwrite", action="store_true")
+  ex.add_argument("--quantize", default="float32", choices=("float32", "bf16", "int8"),
+                  help="weight format of the exported step (int8: the head's Dense layers and wide pointwise convs)")
   ex.add_argument("--include-critic", action="store_true", help="also export the world-model critic decision")
   ex.add_argument("--critic-dit", default=None, help="world-model (DiT) run of the critic (implies --include-critic)")
   ex.add_argument("--critic-vae", default=None, help="VAE run of the critic (default: the DiT run's own)")
@@ -237,7 +243,10 @@ def build_parser() -> argparse.ArgumentParser:
   sweep.set_defaults(fn=_cmd_sweep)
 
   bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
-  bench.add_argument("what", choices=("render", "policy", "data", "critic"))
+  bench.add_argument("what", choices=("render", "policy", "runtime", "data", "critic"))
+  bench.add_argument("--bundle", default="", help="runtime: comma-separated bundles (default: the paper-size "
+                     "agent exported float32 and int8)")
+  bench.add_argument("--steps", type=int, default=100, help="runtime: timed control steps per bundle")
   bench.add_argument("--vae", default=None, help="critic: trained VAE run (default: random init; latency is the same)")
   bench.add_argument("--dit", default=None, help="critic: trained world-model (DiT) run")
   bench.add_argument("--ddim-steps", type=int, default=4)

@@ -162,13 +162,20 @@ def _latest_step(workdir: str) -> int | None:
 
 def export_bundle(workdir: str, out_dir: str, *, include_critic: bool = False, batch_size: int | str = 1,
                   platforms: tuple[str, ...] = ("cpu",), overwrite: bool = False, model=None,
-                  config=None) -> dict:
+                  config=None, quantize: str = "float32") -> dict:
   """Exports the latest checkpoint of a reactive/GNM run to a bundle directory; returns the manifest.
 
   `batch_size` 1 (the robot) or "b" for a symbolic batch (batched simulation). `platforms` are the
   backends the StableHLO is lowered for (e.g. ("cpu", "cuda")). `model`/`config` skip restoring the
   checkpoint (tests and in-memory models); otherwise `eval.policies.load_run(workdir)` restores it.
+  `quantize` is the weight format of the step (`policy_step.QUANTIZATIONS`): "float32" as trained,
+  "bf16" dot kernels, or "int8" (`policy_step.INT8_STEP`: the head's Dense layers and the wide pointwise
+  convs, ~0.6-0.7x the float32 step's latency on a CPU). The runtime runs every format alike: the
+  dequantisation is inside the exported function. Check a quantized run closed-loop before flying it
+  (`python -m broncho_jax.eval.flight_report --run R --quantize int8` flies the same weights).
   """
+  if quantize not in PS.QUANTIZATIONS:   # before restoring anything
+    raise ValueError(f"unknown quantization {quantize!r} (known: {', '.join(PS.QUANTIZATIONS)})")
   if model is None:
     from broncho_jax.eval import policies  # local: pulls in orbax and the trainer
     config, _, model = policies.load_run(workdir)
@@ -176,7 +183,7 @@ def export_bundle(workdir: str, out_dir: str, *, include_critic: bool = False, b
   kind = {"reactive": "stream", "gnm": "history"}.get(task)
   if kind is None:
     raise ValueError(f"{workdir}: task {task!r} has no policy export (known: reactive, gnm)")
-  params = PS.stream_params(model)
+  params = PS.quantized_params(model, quantize)
   fn, weights = policy_function(params, kind)
   state = initial_state(params, kind)
   if isinstance(batch_size, str):
@@ -205,6 +212,7 @@ def export_bundle(workdir: str, out_dir: str, *, include_critic: bool = False, b
       "task": task, "kind": kind, "actions": A.action_names(), "image_shape": list(IMAGE_SHAPE),
       "image_dtype": "uint8", "context_size": int(mcfg.get("context_size", 1)),
       "fusion": mcfg.get("fusion") if kind == "stream" else None, "top_k": PS.MAX_TOP_K,
+      "quantize": quantize,
       "batch_size": batch_size if isinstance(batch_size, str) else int(batch_size),
       "policy": POLICY_FUNCTION, "critic": critic, "config": json.loads(json.dumps(cfg, default=str)),
       "source": {"workdir": os.path.abspath(workdir) if workdir else None, "checkpoint_step":

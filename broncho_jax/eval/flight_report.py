@@ -1,6 +1,6 @@
 """Closed-loop flights of a trained policy with the expert's view of every step it took.
 
-  python -m broncho_jax.eval.flight_report --run runs/r1 [--max-steps 400] [--json out.json]
+  python -m broncho_jax.eval.flight_report --run runs/r1 [--max-steps 400] [--json out.json] [--quantize int8]
 
 Flies the run's greedy policy to the 17 segmental targets of the held-out phantom (seed 1000, the harness
 `broncho eval` uses: `closed_loop.run_trials`) and, beside each action, asks the oracle what it would accept
@@ -19,6 +19,7 @@ import numpy as np
 
 from broncho_jax.actions import Action, NUM_ACTIONS
 from broncho_jax.eval import closed_loop, policies
+from broncho_jax.models.policy_step import QUANTIZATIONS
 from broncho_jax.sim import airway_gen
 
 
@@ -74,21 +75,31 @@ def fly_policy(tree, targets: list[str], logits_fn, max_steps: int = 400, seed: 
           "trials": per_trial}
 
 
-def fly(run: str, targets: list[str] | None = None, max_steps: int = 400, seed: int = 0) -> dict:
-  """A trained run flown to `targets` (default: the 17 segmental targets) in the held-out phantom."""
+def fly(run: str, targets: list[str] | None = None, max_steps: int = 400, seed: int = 0,
+        quantize: str | None = None) -> dict:
+  """A trained run flown to `targets` (default: the 17 segmental targets) in the held-out phantom.
+  `quantize` flies the deployed weights in that format (see `policies.trained_logits`)."""
   targets = list(airway_gen.DEFAULT_PHANTOM_TARGETS) if targets is None else targets
-  report = fly_policy(airway_gen.heldout_phantom(), targets, policies.trained_logits(run), max_steps, seed)
-  return {"run": run, **report}
+  logits = policies.trained_logits(run, quantize)
+  report = fly_policy(airway_gen.heldout_phantom(), targets, logits, max_steps, seed)
+  return {"run": run, "quantize": quantize, **report}
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
   ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
   ap.add_argument("--run", required=True, help="a reactive or GNM run directory (config.json + checkpoints)")
   ap.add_argument("--max-steps", type=int, default=400)
   ap.add_argument("--targets", default="", help="comma-separated (default: the 17 segmental targets)")
   ap.add_argument("--json", default="", help="also write the whole report here")
-  args = ap.parse_args(argv)
-  report = fly(args.run, [t for t in args.targets.split(",") if t] or None, args.max_steps)
+  ap.add_argument("--quantize", default=None, choices=tuple(QUANTIZATIONS),
+                  help="fly the exported step's weights in this format (default: the training model as trained)")
+  return ap
+
+
+def main(argv=None) -> int:
+  args = build_parser().parse_args(argv)
+  report = fly(args.run, [t for t in args.targets.split(",") if t] or None, args.max_steps,
+               quantize=args.quantize)
   s = report["summary"]
   print(json.dumps({k: s[k] for k in ("trials", "success", "wrong_branch", "mean_generation", "sd_generation",
                                       "reached_generation_2", "mean_actions")}))

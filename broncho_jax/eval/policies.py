@@ -42,9 +42,19 @@ def load_run(workdir: str, use_ema: bool = True):
   return config, task, model
 
 
-def trained_logits(workdir: str):
-  """Batched logits `fn(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8) -> (B, 7)` of a trained run."""
+def trained_logits(workdir: str, quantize: str | None = None):
+  """Batched logits `fn(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8) -> (B, 7)` of a trained run.
+
+  `quantize` None runs the training model as trained; a name of `policy_step.QUANTIZATIONS` ("float32",
+  "bf16", "int8") runs the deployed weights instead: BatchNorm folded and the kernels in that format, as
+  `broncho export --quantize` writes them -- so closed-loop trials measure what the robot would run.
+  """
   _, task, model = load_run(workdir)
+  if quantize is not None:
+    from broncho_jax.models import policy_step   # local: only this path needs the inference preparation
+    prepared = policy_step.quantized_params(model, quantize)
+    return lambda obs, goal: np.asarray(policy_step.full_forward_logits(prepared, jnp.asarray(obs),
+                                                                        jnp.asarray(goal)))
   graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
   @jax.jit

@@ -147,7 +147,5 @@ def int8_agreement(model: nnx.Module, batch: int = 64, hw: tuple[int, int] = (64
   t = model.cfg.context_size + 1
   obs = jnp.asarray(rng.random((batch, t) + hw + (3,), np.float32))
   goal = jnp.asarray(rng.random((batch,) + hw + (3,), np.float32))
-  ref = np.asarray(policy_step.full_forward_logits(policy_step.stream_params(model), obs, goal))
-  quant = policy_step.stream_params(model, **policy_step.INT8_STEP)
-  got = np.asarray(policy_step.full_forward_logits(quant, obs, goal))
-  return float(np.mean(ref.argmax(-1) == got.argmax(-1))), float(np.abs(got - ref).max() / np.abs(ref).max())
+  check = policy_step.quantization_agreement(model, "int8", obs, goal)
+  return check["top1_agreement"], check["logit_max_rel_err"]

@@ -40,6 +40,9 @@ MAX_TOP_K = 5
 # them int8 too bought no speed and tripled the logit error on the trained `small` agent (0.9% -> 2.9%).
 INT8_POINTWISE_MIN = 16384
 INT8_STEP = {"int8_dense": True, "int8_pointwise_min": INT8_POINTWISE_MIN}
+# The weight formats a deployed step can take (`export --quantize`, `flight_report --quantize`), as
+# `stream_params` options. Activations and accumulation stay float32 in all of them.
+QUANTIZATIONS = {"float32": {}, "bf16": {"matmul_dtype": jnp.bfloat16}, "int8": INT8_STEP}
 
 
 @struct.dataclass
@@ -136,6 +139,24 @@ def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.
       module.kernel_scale = nnx.Param(scale)
     module.kernel = nnx.Param(w)
   return StreamParams.from_state(*nnx.split(prepared))
+
+
+def quantized_params(model: nnx.Module, quantize: str = "float32") -> StreamParams:
+  """`stream_params` in one of the named weight formats of `QUANTIZATIONS`."""
+  if quantize not in QUANTIZATIONS:
+    raise ValueError(f"unknown quantization {quantize!r} (known: {', '.join(QUANTIZATIONS)})")
+  return stream_params(model, **QUANTIZATIONS[quantize])
+
+
+def quantization_agreement(model: nnx.Module, quantize: str, obs: jax.Array, goal: jax.Array) -> dict[str, float]:
+  """How far the `quantize` step's logits are from the float32 step's on the same (obs, goal) batch:
+  top-1 agreement, top-3 set agreement and the largest logit difference relative to the largest logit."""
+  ref = np.asarray(full_forward_logits(stream_params(model), obs, goal))
+  got = np.asarray(full_forward_logits(quantized_params(model, quantize), obs, goal))
+  top3 = lambda x: np.sort(np.argsort(-x, axis=-1)[:, :3], axis=-1)
+  return {"top1_agreement": float(np.mean(ref.argmax(-1) == got.argmax(-1))),
+          "top3_set_agreement": float(np.mean(np.all(top3(ref) == top3(got), axis=-1))),
+          "logit_max_rel_err": float(np.abs(got - ref).max() / max(np.abs(ref).max(), 1e-12))}
 
 
 def _dot_modules(model: nnx.Module) -> list[tuple[tuple, nnx.Module]]:

@@ -124,3 +124,45 @@ def test_export_refuses_an_unknown_task_and_an_existing_bundle(tiny_run, tiny_bu
     export.export_bundle("", str(tmp_path / "x"), model=model, config=bad)
   with pytest.raises(FileExistsError, match="a bundle is already there"):
     export.export_bundle(tiny_run, tiny_bundle)
+
+
+def test_int8_bundle_runs_the_quantized_step_close_to_float32(tiny_run, tiny_bundle, tmp_path):
+  """`quantize="int8"` stores the chosen kernels as int8 in the bundle; the runtime runs them as the
+  quantized stream step does, and the logits stay near the float32 bundle's."""
+  out = str(tmp_path / "int8")
+  man = export.export_bundle(tiny_run, out, quantize="int8")
+  assert man["quantize"] == "int8" and read_manifest(tiny_bundle)["quantize"] == "float32"
+  _, _, model = policies.load_run(tiny_run)
+  params = PS.quantized_params(model, "int8")
+  quantized = {n for n, w in export.split_weights(params)[1].items() if w.dtype == np.int8}
+  weights = bundle_lib.load_npz(os.path.join(out, "policy_step.weights.npz"))
+  assert quantized and {n for n, w in weights.items() if w.dtype == np.int8} == quantized
+  assert (os.path.getsize(os.path.join(out, "policy_step.weights.npz"))
+          < 0.7 * os.path.getsize(os.path.join(tiny_bundle, "policy_step.weights.npz")))
+  b8, b32 = bundle_lib.load_bundle(out), bundle_lib.load_bundle(tiny_bundle)
+  state = PS.init_stream_state(params)
+  obs, goals, goal_of = _episode()
+  for t in range(len(obs)):
+    changed = t == 0 or goal_of[t] != goal_of[t - 1]
+    got, got_topk = b8.policy.step(obs[t], goals[goal_of[t]], changed)
+    ref, ref_topk, state = PS.stream_step(params, state, obs[t][None], goals[goal_of[t]][None],
+                                          np.asarray([changed]))
+    np.testing.assert_allclose(got, np.asarray(ref[0]), rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(got_topk, np.asarray(ref_topk[0]))
+    full, _ = b32.policy.step(obs[t], goals[goal_of[t]], changed)
+    assert np.abs(got - full).max() <= 0.05 * np.abs(full).max()
+    assert not np.array_equal(got, full)      # the int8 kernels are what ran
+
+
+def test_quantize_names_are_the_same_for_cli_export_and_flight_report():
+  from broncho_jax import cli
+  from broncho_jax.eval import flight_report
+  parser = cli.build_parser()
+  for name in PS.QUANTIZATIONS:
+    assert parser.parse_args(["export", "--workdir", "w", "--out", "o", "--quantize", name]).quantize == name
+    assert flight_report.build_parser().parse_args(["--run", "r", "--quantize", name]).quantize == name
+  with pytest.raises(SystemExit):
+    parser.parse_args(["export", "--workdir", "w", "--out", "o", "--quantize", "int4"])
+  tiny = reactive.ReactiveConfig.from_dict(configs.load_config("experiments/reactive.py:tiny").model.to_dict())
+  with pytest.raises(ValueError, match="unknown quantization 'int4'"):
+    PS.quantized_params(reactive.ReactiveAgent(tiny, rngs=nnx.Rngs(0)), "int4")
