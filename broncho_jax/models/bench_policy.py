@@ -104,7 +104,7 @@ def bench_train(variant: str = "paper", batch: int = 32, steps: int = 5, warmup:
   cfg = ConfigDict({"model": reactive_config(variant, fusion=fusion).to_dict()})
   tx = optax.adamw(5e-4, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.01)
   graphdef, state = state_lib.init_state(task, cfg, tx, seed)
-  step_fn = jax.jit(state_lib.make_train_step(task, graphdef, tx))
+  step_fn = jax.jit(state_lib.make_train_step(task, graphdef, tx), donate_argnums=0)   # as `broncho train`
   data = random_batch(jax.random.key(seed), batch, cfg.model.context_size)
   times = []
   for i in range(warmup + steps):

@@ -24,7 +24,13 @@ class Checkpointer:
   def latest_step(self) -> int | None:
     return self.manager.latest_step()
 
+  def should_save(self, step: int, force: bool = False) -> bool:
+    """Whether `save(step, ..., force)` would write a checkpoint (the save interval, or forced)."""
+    return bool(force) or self.manager.should_save(int(step))
+
   def save(self, step: int, state: Any, data_iterator=None, force: bool = False) -> bool:
+    """Saves (async unless configured otherwise): `state`'s buffers must stay untouched until the write
+    finishes, so a caller that donates them to its next step passes a copy (see `train.loop`)."""
     items = {"state": ocp.args.StandardSave(state)}
     if data_iterator is not None:
       items["data"] = _iterator_save(data_iterator)

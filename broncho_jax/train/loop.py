@@ -13,6 +13,7 @@ import time
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from broncho_jax.train import checkpoint as ckpt_lib
@@ -60,7 +61,9 @@ def build(config, task):
     state = states[0]
   rep = distributed.replicated(mesh)
   state = distributed.replicate(state, mesh)
-  train_step = jax.jit(step_fn, out_shardings=(rep, rep))
+  # The state is donated: its buffers become the next state's (an in-place optimizer update instead of a
+  # fresh ~4 x params bytes each step; the paper-size step at batch 32 measured 24.7 -> 27.9 samples/s).
+  train_step = jax.jit(step_fn, out_shardings=(rep, rep), donate_argnums=0)
   eval_step = jax.jit(eval_fn)
   return graphdef, state, train_step, eval_step, mesh, len(specs)
 
@@ -122,7 +125,10 @@ def train(config, workdir: str, task, progress: bool = True, stop_after: int | N
       acc, t0 = [], time.perf_counter()
     if eval_every and (done % eval_every == 0 or done == total) and hasattr(task, "evaluate"):
       last.update(writer.write(done, evaluate(task, config, state, eval_step, mesh, n_rep)))
-    ckpt.save(done, state, train_iter, force=(done == total))
+    if ckpt.should_save(done, force=(done == total)):
+      # The next step donates `state`, and orbax leaves it to the caller not to touch buffers an async
+      # write may still read: the write gets its own copy (one copy per save, not per step).
+      ckpt.save(done, jax.tree.map(jnp.copy, state), train_iter, force=(done == total))
   bar.close()
   ckpt.close()
   writer.close()

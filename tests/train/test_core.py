@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from broncho_jax.train import loop, metrics
+from broncho_jax.train import checkpoint as ckpt_lib, distributed, loop, metrics
 from tests.train.toy_task import ToyTask, toy_config
 
 
@@ -42,6 +42,28 @@ def test_kill_and_resume_is_bit_exact(tmp_path):
                _plain(resumed["state"].model_state))
   steps = [r["step"] for r in metrics.read_metrics(str(tmp_path / "b")) if "train/loss" in r]
   assert steps[-1] == 6
+
+
+def test_the_step_donates_its_state_and_every_async_checkpoint_stays_intact(tmp_path):
+  """The jitted step reuses the state's buffers; each async checkpoint still holds its own step's values
+  (the loop hands orbax a copy), equal to a run stopped at that step."""
+  cfg = toy_config(4)
+  _, state, train_step, _, mesh, _ = loop.build(cfg, ToyTask())
+  batch = distributed.put_batch(next(ToyTask().train_iterator(cfg, int(cfg.input.batch_size), 0, 1)), mesh)
+  leaf = jax.tree.leaves(state.params)[0]
+  train_step(state, batch)
+  assert leaf.is_deleted()
+  cfg.train.ckpt_every, cfg.train.keep = 1, 4
+  loop.train(cfg, str(tmp_path / "every"), ToyTask(), progress=False)
+  ckpt = ckpt_lib.Checkpointer(str(tmp_path / "every" / "checkpoints"))
+  try:
+    assert ckpt.manager.all_steps() == [1, 2, 3, 4]
+    for k in (1, 2, 3):
+      ref = loop.train(toy_config(4), str(tmp_path / f"stop{k}"), ToyTask(), progress=False, stop_after=k)
+      restored = ckpt.restore(ckpt_lib.abstract_like(ref["state"]), step=k)
+      jax.tree.map(np.testing.assert_array_equal, _params(ref), jax.tree.map(np.asarray, restored.params))
+  finally:
+    ckpt.close()
 
 
 def test_vmapped_replicas_equal_separate_runs(tmp_path):
