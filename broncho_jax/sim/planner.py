@@ -26,6 +26,7 @@ from broncho_jax.sim.scene import Scene
 from broncho_jax.sim.tree import AirwayTree
 
 MAX_PATH_SAMPLES = 1024
+KEYFRAME_BUCKET = 32   # keyframe selection renders its candidate views in batches of a multiple of this
 
 
 @dataclasses.dataclass(frozen=True)
@@ -153,19 +154,27 @@ def _subgoal_indices(scene: Scene, positions, rotations, s, acts, pos0, rot0, cf
   idx, last_s = [], 0.0
   if cfg.keyframe_ssim > 0 and cand.size:
     from broncho_jax.sim import appearance, render  # local: planning-only rendering
-    from broncho_jax.sim.ssim import ssim_matrix
     pos = np.concatenate([np.asarray(pos0)[None], positions[cand]]).astype(np.float32)
     rot = np.concatenate([np.asarray(rot0)[None], rotations[cand]]).astype(np.float32)
+    # Padded (repeating the last pose) to a multiple of KEYFRAME_BUCKET views: every target has its own
+    # candidate count, and each count compiled the renderer and the SSIM matrix afresh (~2 s per target,
+    # most of a dataset build at test scale). The virtual style draws no noise, so the keys do not matter.
+    m = len(pos)
+    pad = -m % KEYFRAME_BUCKET
+    pos, rot = np.concatenate([pos, np.repeat(pos[-1:], pad, 0)]), np.concatenate([rot, np.repeat(rot[-1:], pad, 0)])
     keys = jax.random.split(jax.random.key(0), len(pos))
     views, _ = render.render_frames(scene, jnp.asarray(pos), jnp.asarray(rot), appearance.virtual_appearance(),
                                     keys, style="virtual")
-    sim = np.asarray(ssim_matrix(views, views))     # (C+1, C+1); row/col 0 is the start view
-    last = 0
+    # Only SSIMs to the last keyframe are read, so one column per keyframe (view 0 is the start view), not
+    # the whole (C+1)^2 matrix: the pairs are the costly part (a Gaussian filter each), 3.6 s for 160 views.
+    to_last = np.asarray(_ssim_to_view(views, 0))
     for k, i in enumerate(cand, start=1):
       gap = s[i] - last_s
-      if gap >= cfg.subgoal_spacing_mm and (sim[k, last] < cfg.keyframe_ssim or 0 < cfg.max_subgoal_spacing_mm <= gap):
+      if gap >= cfg.subgoal_spacing_mm and (to_last[k] < cfg.keyframe_ssim or 0 < cfg.max_subgoal_spacing_mm <= gap):
         idx.append(int(i))
-        last, last_s = k, s[i]
+        last_s = s[i]
+        if k < m - 1:
+          to_last = np.asarray(_ssim_to_view(views, k))
   else:
     for i in cand:
       if s[i] - last_s >= cfg.subgoal_spacing_mm:
@@ -174,6 +183,13 @@ def _subgoal_indices(scene: Scene, positions, rotations, s, acts, pos0, rot0, cf
   if not idx or idx[-1] != n - 1:
     idx.append(n - 1)
   return np.asarray(idx)
+
+
+@jax.jit
+def _ssim_to_view(views: jax.Array, j: jax.Array) -> jax.Array:
+  """SSIM of every view against view `j`: column j of `ssim_matrix(views, views)`, the same pairs."""
+  from broncho_jax.sim.ssim import ssim_matrix  # local: planning-only
+  return ssim_matrix(views, jax.lax.dynamic_slice_in_dim(views, j, 1, axis=0))[:, 0]
 
 
 def make_plan(tree: AirwayTree, scene: Scene, target: str, terminal_branch: int, cfg: PlanConfig = PlanConfig(),
