@@ -90,8 +90,15 @@ def test_class_weighted_loss_matches_sklearn_weighted_log_loss(data_dir):
   batch = {"obs": rng.integers(0, 255, (5, 2, 64, 85, 3), dtype=np.uint8),
            "goal": rng.integers(0, 255, (5, 64, 85, 3), dtype=np.uint8),
            "action": labels, "acceptable": np.eye(7, dtype=bool)[labels]}
-  loss, _ = task.loss(model, batch, None, train=False)
-  probs = np.asarray(jax.nn.softmax(task.logits(model, batch), -1), np.float64)
+  graphdef, state = nnx.split(model)
+
+  @jax.jit   # one compiled forward (op by op, the eager EfficientNet took about a minute)
+  def loss_and_logits(state, batch):
+    m = nnx.merge(graphdef, state)
+    return task.loss(m, batch, None, train=False)[0], task.logits(m, batch)
+
+  loss, logits = loss_and_logits(state, batch)
+  probs = np.asarray(jax.nn.softmax(logits, -1), np.float64)
   probs /= probs.sum(-1, keepdims=True)   # float32 softmax rows sum to 1 only within ~1e-7
   expected = log_loss(labels, probs, sample_weight=np.asarray(weights)[labels], labels=list(range(7)))
   assert float(loss) == pytest.approx(expected, rel=1e-4)
