@@ -20,7 +20,7 @@ demo: $(BIN)/.installed
 # CPU test suite (CI runs exactly this). Heavy tests are marked `slow` and run with `make test-all`.
 # The tests run on the allocator `broncho` uses (mimalloc preloaded, see broncho_jax/allocator.py).
 test: $(BIN)/.installed
-	$(BIN)/python -m broncho_jax.allocator $(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m broncho_jax.allocator $(BIN)/python -m pytest -q -m "not slow" --durations=15
 
 test-all: $(BIN)/.installed
 	$(BIN)/python -m broncho_jax.allocator $(BIN)/python -m pytest -q
