@@ -23,28 +23,32 @@ def _episode(n=5, seed=1):
   return obs, goals, goal_of
 
 
-def test_exported_step_equals_training_model_through_a_goal_change(tiny_run, tiny_bundle):
-  config, task, model = policies.load_run(tiny_run)
-  params = PS.stream_params(model)
+def _steps_beside_stream_step(bundle, params):
+  """Flies `_episode()` through `bundle` and `PS.stream_step(params)` side by side, asserting every step's
+  logits and top-k equal; yields (frame history (2, H, W, 3), goal, goal_changed, the bundle's logits)."""
   state = PS.init_stream_state(params)
-  b = bundle_lib.load_bundle(tiny_bundle)
   obs, goals, goal_of = _episode()
-  full_forward = nnx.jit(lambda m, batch: task.logits(m, batch))
-  b.policy.reset()
-  seen = []
+  bundle.policy.reset()
   for t in range(len(obs)):
     changed = t == 0 or goal_of[t] != goal_of[t - 1]
-    got_logits, got_topk = b.policy.step(obs[t], goals[goal_of[t]], changed)
-    ref_logits, ref_topk, state = PS.stream_step(params, state, obs[t][None], goals[goal_of[t]][None],
-                                                 np.asarray([changed]))
-    np.testing.assert_allclose(got_logits, np.asarray(ref_logits[0]), rtol=1e-5, atol=1e-5)
+    goal = goals[goal_of[t]]
+    got, got_topk = bundle.policy.step(obs[t], goal, changed)
+    ref, ref_topk, state = PS.stream_step(params, state, obs[t][None], goal[None], np.asarray([changed]))
+    np.testing.assert_allclose(got, np.asarray(ref[0]), rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(got_topk, np.asarray(ref_topk[0]))
+    yield np.stack([obs[max(t - 1, 0)], obs[t]]), goal, changed, got
+
+
+def test_exported_step_equals_training_model_through_a_goal_change(tiny_run, tiny_bundle):
+  config, task, model = policies.load_run(tiny_run)
+  full_forward = nnx.jit(lambda m, batch: task.logits(m, batch))
+  seen = []
+  for hist, goal, _, got in _steps_beside_stream_step(bundle_lib.load_bundle(tiny_bundle), PS.stream_params(model)):
     # The unfolded training model's own forward (BatchNorm with running statistics, history padded by
     # repeating the first frame), as the trainer evaluates it.
-    hist = np.stack([obs[max(t - 1, 0)], obs[t]])[None]
-    full = full_forward(model, {"obs": hist, "goal": goals[goal_of[t]][None]})
-    np.testing.assert_allclose(got_logits, np.asarray(full[0]), rtol=1e-4, atol=1e-4)
-    seen.append(got_logits)
+    full = full_forward(model, {"obs": hist[None], "goal": goal[None]})
+    np.testing.assert_allclose(got, np.asarray(full[0]), rtol=1e-4, atol=1e-4)
+    seen.append(got)
   # Not a vacuous comparison: the logits respond to the frames.
   assert np.ptp(np.stack(seen), axis=0).max() > 1e-3
 
@@ -139,17 +143,9 @@ def test_int8_bundle_runs_the_quantized_step_close_to_float32(tiny_run, tiny_bun
   assert quantized and {n for n, w in weights.items() if w.dtype == np.int8} == quantized
   assert (os.path.getsize(os.path.join(out, "policy_step.weights.npz"))
           < 0.7 * os.path.getsize(os.path.join(tiny_bundle, "policy_step.weights.npz")))
-  b8, b32 = bundle_lib.load_bundle(out), bundle_lib.load_bundle(tiny_bundle)
-  state = PS.init_stream_state(params)
-  obs, goals, goal_of = _episode()
-  for t in range(len(obs)):
-    changed = t == 0 or goal_of[t] != goal_of[t - 1]
-    got, got_topk = b8.policy.step(obs[t], goals[goal_of[t]], changed)
-    ref, ref_topk, state = PS.stream_step(params, state, obs[t][None], goals[goal_of[t]][None],
-                                          np.asarray([changed]))
-    np.testing.assert_allclose(got, np.asarray(ref[0]), rtol=1e-5, atol=1e-5)
-    np.testing.assert_array_equal(got_topk, np.asarray(ref_topk[0]))
-    full, _ = b32.policy.step(obs[t], goals[goal_of[t]], changed)
+  b32 = bundle_lib.load_bundle(tiny_bundle)
+  for hist, goal, changed, got in _steps_beside_stream_step(bundle_lib.load_bundle(out), params):
+    full, _ = b32.policy.step(hist[-1], goal, changed)
     assert np.abs(got - full).max() <= 0.05 * np.abs(full).max()
     assert not np.array_equal(got, full)      # the int8 kernels are what ran
 
