@@ -1,5 +1,6 @@
 """The serial driver against a fake device on a pseudo-terminal: ACK/DONE, ERR, timeouts -> link loss, e-stop."""
 import os
+import select
 import threading
 import time
 import tty
@@ -29,7 +30,7 @@ class FakeDevice(threading.Thread):
     self.port = os.ttyname(slave)
     self._slave = slave
     self.script, self.hello, self.pong = list(script), hello, pong
-    self.received, self.commands, self._stop = [], 0, threading.Event()
+    self.received, self.commands, self._halt = [], 0, threading.Event()   # not `_stop`: Thread.join calls its own
     self.bend = [0.0, 0.0]
     self.start()
 
@@ -38,7 +39,12 @@ class FakeDevice(threading.Thread):
 
   def run(self):
     buf = b""
-    while not self._stop.is_set():
+    while not self._halt.is_set():
+      # Polls, so close() can join the thread before freeing its fd numbers: a thread still blocked in
+      # read() on a closed master's number would read the next test's pty (openpty reuses the numbers) and
+      # answer that test's commands with this device's script (a flake seen once in CI).
+      if not select.select([self.master], [], [], 0.05)[0]:
+        continue
       try:
         chunk = os.read(self.master, 256)
       except OSError:
@@ -76,7 +82,8 @@ class FakeDevice(threading.Thread):
         self._send("FAULT motor overcurrent")
 
   def close(self):
-    self._stop.set()
+    self._halt.set()
+    self.join(timeout=2.0)
     for fd in (self.master, self._slave):
       try:
         os.close(fd)
