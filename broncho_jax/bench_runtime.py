@@ -6,7 +6,7 @@
 `broncho bench policy` times `policy_step.stream_step` on device-resident frames. This times what the runtime
 does each control cycle (`runtime.bundle.Policy.step`): uint8 frame and goal from the host, the deserialized
 `jax.export` function with its weights as ~500 arguments, logits and top-k back to numpy. The bundles run
-round-robin in chunks (as `bench_policy.bench_streams`), so a slow spell of the machine falls on all alike.
+round-robin in chunks (`timing.interleaved_times`, as `bench policy`), so a slow spell of the machine falls on all alike.
 
 JSON: {"bundles": {name: {"step_ms_p50", "step_ms_p99", "quantize", "fusion", "num_parameters",
 "weights_mb"}}, "steps", "allocator"}; `name` is the bundle's directory name (float32 / int8 when exported
@@ -14,13 +14,13 @@ here).
 """
 from __future__ import annotations
 
+import itertools
 import os
 import tempfile
-import time
 
 import numpy as np
 
-from broncho_jax import allocator
+from broncho_jax import allocator, timing
 
 
 def export_paper_bundles(out_dir: str, quantizations: tuple[str, ...] = ("float32", "int8"),
@@ -42,41 +42,31 @@ def export_paper_bundles(out_dir: str, quantizations: tuple[str, ...] = ("float3
   return paths
 
 
+def _fresh_frame_steps(b, frames: np.ndarray):
+  """A call that runs one control cycle on the next frame, the goal (frames[0]) unchanged. Policy.step
+  returns numpy, so the cycle has finished when the call returns."""
+  count = itertools.count()
+  return lambda: b.policy.step(frames[next(count) % len(frames)], frames[0], False)
+
+
 def bench_bundles(paths: list[str], steps: int = 100, warmup: int = 5, chunk: int = 10, seed: int = 0) -> dict:
   """{name: figures} of batch-1 `Policy.step` calls, a fresh frame each call and the goal unchanged."""
   from broncho_jax.runtime import bundle as bundle_lib
 
   loaded = {os.path.basename(os.path.normpath(p)): bundle_lib.load_bundle(p) for p in paths}
   rng = np.random.default_rng(seed)
-  results = {}
+  calls = {}
   for name, b in loaded.items():
-    shape = b.image_shape
-    frames = rng.integers(0, 256, (8,) + shape, dtype=np.uint8)
+    frames = rng.integers(0, 256, (8,) + b.image_shape, dtype=np.uint8)
     b.policy.reset()
     b.policy.step(frames[0], frames[0], True)
-    results[name] = {"bundle": b, "frames": frames, "goal": frames[0], "times": [], "calls": 0}
-
-  def run(r, n, record=True):
-    for _ in range(n):
-      frame = r["frames"][r["calls"] % len(r["frames"])]
-      r["calls"] += 1
-      t0 = time.perf_counter()
-      r["bundle"].policy.step(frame, r["goal"], False)   # returns numpy: the call has finished
-      if record:
-        r["times"].append(time.perf_counter() - t0)
-
-  for r in results.values():
-    run(r, warmup, record=False)
-  for _ in range(-(-steps // chunk)):
-    for r in results.values():
-      run(r, chunk)
+    calls[name] = _fresh_frame_steps(b, frames)
+  times = timing.interleaved_times(calls, steps, warmup, chunk)
   out = {}
-  for name, r in results.items():
-    ms = np.asarray(r["times"][:steps]) * 1e3
-    b = r["bundle"]
+  for name, b in loaded.items():
+    p50, p99 = timing.percentiles_ms(times[name])
     fn = b.manifest["functions"][b.manifest["policy"]]
-    out[name] = {"step_ms_p50": round(float(np.percentile(ms, 50)), 3),
-                 "step_ms_p99": round(float(np.percentile(ms, 99)), 3),
+    out[name] = {"step_ms_p50": round(p50, 3), "step_ms_p99": round(p99, 3),
                  "quantize": b.manifest.get("quantize", "float32"), "fusion": b.manifest.get("fusion"),
                  "num_parameters": int(fn["num_parameters"]),
                  "weights_mb": round(os.path.getsize(os.path.join(b.path, fn["weights"])) / 2**20, 2)}

@@ -33,7 +33,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from broncho_jax import allocator
+from broncho_jax import allocator, timing
 from broncho_jax.models import policy_step
 from broncho_jax.models.gnm import build_policy
 from broncho_jax.models.reactive import count_params
@@ -47,30 +47,21 @@ def random_batch(key: jax.Array, batch: int, context: int, hw: tuple[int, int] =
           "action": action, "acceptable": jax.nn.one_hot(action, num_actions) > 0}
 
 
-def _percentiles(times_s: list[float]) -> tuple[float, float]:
-  ms = np.asarray(times_s) * 1e3
-  return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
-
-
 class _StreamCase:
-  """One prepared streaming step (a model and its `stream_params` options) and the times it has run."""
+  """One prepared streaming step (a model and its `stream_params` options); each call is one timed cycle."""
 
   def __init__(self, model: nnx.Module, frames: list[jax.Array], **prepare: Any):
     self.params = policy_step.stream_params(model, **prepare)
-    self.frames, self.goal, self.times, self.calls = frames, frames[0], [], 0
+    self.frames, self.goal, self.calls = frames, frames[0], 0
     state = policy_step.init_stream_state(self.params, 1)
     _, _, self.state = policy_step.stream_step(self.params, state, frames[0], self.goal, jnp.ones((1,), bool))
     self.same = jnp.zeros((1,), bool)
 
-  def run(self, steps: int, record: bool = True) -> None:
-    for _ in range(steps):
-      frame = self.frames[self.calls % len(self.frames)]
-      self.calls += 1
-      t0 = time.perf_counter()
-      logits, topk, self.state = policy_step.stream_step(self.params, self.state, frame, self.goal, self.same)
-      jax.block_until_ready((logits, topk))
-      if record:
-        self.times.append(time.perf_counter() - t0)
+  def __call__(self) -> None:
+    frame = self.frames[self.calls % len(self.frames)]
+    self.calls += 1
+    logits, topk, self.state = policy_step.stream_step(self.params, self.state, frame, self.goal, self.same)
+    jax.block_until_ready((logits, topk))
 
 
 def bench_streams(cases: dict[str, tuple[nnx.Module, dict]], steps: int = 100, warmup: int = 5,
@@ -78,17 +69,13 @@ def bench_streams(cases: dict[str, tuple[nnx.Module, dict]], steps: int = 100, w
   """{name: (p50, p99) ms} of batch-1 streaming steps, a fresh frame each call and the goal unchanged.
 
   `cases` maps a name to (model, `stream_params` options). The cases run round-robin in chunks of `chunk`
-  steps, so a slow spell of a shared machine falls on all of them alike and their ratios stay comparable.
+  steps (`timing.interleaved_times`), so a slow spell of a shared machine falls on all of them alike.
   """
   frames = np.random.default_rng(seed).random((8, 1) + hw + (3,), np.float32)
   frames = [jax.device_put(f) for f in frames]   # on device before timing: the runtime's camera path is separate
   runs = {name: _StreamCase(model, frames, **prepare) for name, (model, prepare) in cases.items()}
-  for case in runs.values():
-    case.run(warmup, record=False)
-  for _ in range(-(-steps // chunk)):
-    for case in runs.values():
-      case.run(chunk)
-  return {name: _percentiles(case.times[:steps]) for name, case in runs.items()}
+  times = timing.interleaved_times(runs, steps, warmup, chunk)
+  return {name: timing.percentiles_ms(t) for name, t in times.items()}
 
 
 def bench_train(variant: str = "paper", batch: int = 32, steps: int = 5, warmup: int = 2, seed: int = 0,
