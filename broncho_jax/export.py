@@ -174,8 +174,7 @@ def export_bundle(workdir: str, out_dir: str, *, include_critic: bool = False, b
   dequantisation is inside the exported function. Check a quantized run closed-loop before flying it
   (`python -m broncho_jax.eval.flight_report --run R --quantize int8` flies the same weights).
   """
-  if quantize not in PS.QUANTIZATIONS:   # before restoring anything
-    raise ValueError(f"unknown quantization {quantize!r} (known: {', '.join(PS.QUANTIZATIONS)})")
+  PS.check_quantization(quantize)   # before restoring anything
   if model is None:
     from broncho_jax.eval import policies  # local: pulls in orbax and the trainer
     config, _, model = policies.load_run(workdir)

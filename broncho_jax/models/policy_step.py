@@ -141,10 +141,14 @@ def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.
   return StreamParams.from_state(*nnx.split(prepared))
 
 
-def quantized_params(model: nnx.Module, quantize: str = "float32") -> StreamParams:
-  """`stream_params` in one of the named weight formats of `QUANTIZATIONS`."""
+def check_quantization(quantize: str) -> None:
   if quantize not in QUANTIZATIONS:
     raise ValueError(f"unknown quantization {quantize!r} (known: {', '.join(QUANTIZATIONS)})")
+
+
+def quantized_params(model: nnx.Module, quantize: str = "float32") -> StreamParams:
+  """`stream_params` in one of the named weight formats of `QUANTIZATIONS`."""
+  check_quantization(quantize)
   return stream_params(model, **QUANTIZATIONS[quantize])
 
 
