@@ -286,7 +286,7 @@ def tref():
   torch = pytest.importorskip("torch", exc_type=ImportError)   # also skip a torch that fails to import
   torch.set_num_threads(1)
   torch.manual_seed(0)
-  from tests.models import torch_reference
+  from broncho_jax.models import torch_reference
   return torch, torch_reference
 
 
@@ -330,7 +330,11 @@ def test_torch_parity_whole_vint_network(tref, fusion):
   """The whole ViNT network (paper widths for `early`, a quarter-width backbone for `late` to save time)."""
   torch, ref = tref
   width = 1.0 if fusion == "early" else 0.25
-  tnet = ref.randomize_batchnorm(ref.ViNT(context=1, width=width, late=fusion == "late")).eval()
+  rng = np.random.default_rng(2)
+  obs = rng.uniform(-1, 1, (2, 2, H, W, 3)).astype(np.float32)
+  goal = rng.uniform(-1, 1, (2, H, W, 3)).astype(np.float32)
+  t_obs = torch.cat([_nchw(torch, obs[:, 0]), _nchw(torch, obs[:, 1])], 1)
+  tnet = ref.calibrate_batchnorm(ref.ViNT(context=1, width=width, late=fusion == "late"), t_obs, _nchw(torch, goal))
   sd = tnet.state_dict()
   cfg = TI.vint_config_from_state_dict(TI.to_numpy(sd), width=width, normalize=False)
   assert (cfg.context_size, cfg.fusion, cfg.padding_size) == (1, fusion, (224, 224))
@@ -339,30 +343,34 @@ def test_torch_parity_whole_vint_network(tref, fusion):
   assert not rep.unused and not rep.kept_init
   assert any(k.startswith("obs_encoder._fc.") for k in rep.ignored)
   model.eval()
-  rng = np.random.default_rng(2)
-  obs = rng.uniform(-1, 1, (2, 2, H, W, 3)).astype(np.float32)
-  goal = rng.uniform(-1, 1, (2, H, W, 3)).astype(np.float32)
   with torch.no_grad():
-    t_obs = torch.cat([_nchw(torch, obs[:, 0]), _nchw(torch, obs[:, 1])], 1)
     want = tnet(t_obs, _nchw(torch, goal)).numpy()
+  _assert_input_dependent(want, atol=2e-4)
   got = PS.full_forward_logits(PS.stream_params(model), obs, goal)   # folded BN, as the runtime runs it
   np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-4)
 
 
+def _assert_input_dependent(logits, atol):
+  """The two samples' logits differ by far more than the parity tolerance: a network whose output ignores its
+  input (as an untrained one with made-up BN statistics does, to ~1e-8) would pass any parity check."""
+  assert np.abs(logits[0] - logits[1]).max() > 10 * atol
+
+
 def test_torch_parity_gnm(tref):
   torch, ref = tref
-  tnet = ref.randomize_batchnorm(ref.GNM(context=1, width=0.5, obs_enc=64, goal_hidden=64, goal_enc=48,
-                                         hidden=(32, 16))).eval()
+  rng = np.random.default_rng(3)
+  obs = rng.uniform(-1, 1, (2, 2, H, W, 3)).astype(np.float32)
+  goal = rng.uniform(-1, 1, (2, H, W, 3)).astype(np.float32)
+  t_obs = torch.cat([_nchw(torch, obs[:, 0]), _nchw(torch, obs[:, 1])], 1)
+  tnet = ref.calibrate_batchnorm(ref.GNM(context=1, width=0.5, obs_enc=64, goal_hidden=64, goal_enc=48,
+                                         hidden=(32, 16)), t_obs, _nchw(torch, goal))
   sd = tnet.state_dict()
   cfg = TI.gnm_config_from_state_dict(TI.to_numpy(sd), width=0.5, normalize=False)
   model = GNM(cfg, rngs=nnx.Rngs(0))
   rep = TI.import_gnm(model, sd)
   assert not rep.unused and not rep.kept_init
   model.eval()
-  rng = np.random.default_rng(3)
-  obs = rng.uniform(-1, 1, (2, 2, H, W, 3)).astype(np.float32)
-  goal = rng.uniform(-1, 1, (2, H, W, 3)).astype(np.float32)
   with torch.no_grad():
-    t_obs = torch.cat([_nchw(torch, obs[:, 0]), _nchw(torch, obs[:, 1])], 1)
     want = tnet(t_obs, _nchw(torch, goal)).numpy()
+  _assert_input_dependent(want, atol=1e-4)
   np.testing.assert_allclose(_run(model, obs, goal), want, rtol=1e-3, atol=1e-4)

@@ -1,9 +1,10 @@
-"""A small PyTorch re-implementation of ViNT's and GNM's networks, for the import parity tests only.
+"""A small PyTorch re-implementation of ViNT's and GNM's networks: the import parity tests' reference and the
+PyTorch eager baseline that `broncho bench policy` times beside ours (`bench_torch`).
 
 Written from the public layouts (efficientnet_pytorch, torchvision's MobileNetV2, visualnav-transformer), with
 their state_dict names, so that a state_dict made here has the keys and shapes a released checkpoint has.
 EfficientNet pads statically for a nominal 224x224 input, as efficientnet_pytorch does. Importing this module
-needs torch; the tests skip without it.
+needs torch, which is not a dependency: the tests skip and the bench leaves its torch keys out without it.
 """
 import math
 
@@ -24,12 +25,14 @@ def round_filters(c, width):
 
 
 class StaticSameConv(nn.Conv2d):
-  """Conv2dStaticSamePadding: pads for `image_size`, whatever the real input size."""
+  """Conv2dStaticSamePadding: pads for `image_size` (square, or (h, w)), whatever the real input size.
+  Given the real (h, w) it is SAME padding, as ours without `padding_size`."""
 
   def __init__(self, cin, cout, k, stride=1, groups=1, bias=False, image_size=224):
     super().__init__(cin, cout, k, stride, groups=groups, bias=bias)
-    ph = max((math.ceil(image_size / stride) - 1) * stride + k - image_size, 0)
-    self.pad = (ph // 2, ph - ph // 2, ph // 2, ph - ph // 2)
+    h, w = (image_size, image_size) if isinstance(image_size, int) else image_size
+    ph, pw = (max((math.ceil(n / stride) - 1) * stride + k - n, 0) for n in (h, w))
+    self.pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)   # F.pad order: left, right, top, bottom
 
   def forward(self, x):
     return super().forward(F.pad(x, self.pad))
@@ -63,19 +66,19 @@ class MBConvBlock(nn.Module):
 
 class EfficientNet(nn.Module):
 
-  def __init__(self, in_channels=3, width=1.0):
+  def __init__(self, in_channels=3, width=1.0, depth=1.0, image_size=224):
     super().__init__()
-    size = 224
+    size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
     stem = round_filters(32, width)
     self._conv_stem, self._bn0 = StaticSameConv(in_channels, stem, 3, 2, image_size=size), bn(stem)
-    size = math.ceil(size / 2)
+    size = tuple(math.ceil(n / 2) for n in size)
     blocks, cin = [], stem
     for r, k, s, e, _, o in B0:
-      o = round_filters(o, width)
+      o, r = round_filters(o, width), int(math.ceil(depth * r))
       for i in range(r):
         blocks.append(MBConvBlock(cin if i == 0 else o, o, k, s if i == 0 else 1, e, size))
         if i == 0:
-          size = math.ceil(size / s)
+          size = tuple(math.ceil(n / s) for n in size)
       cin = o
     self._blocks = nn.ModuleList(blocks)
     head = round_filters(1280, width)
@@ -125,11 +128,11 @@ class ViNT(nn.Module):
   """ViNT's forward with the 7-way classifier as `action_predictor.0`."""
 
   def __init__(self, context=1, width=1.0, d=512, heads=4, layers=4, ff=2048, mlp=(256, 128, 64, 32),
-               late=False, actions=7):
+               late=False, actions=7, depth=1.0, image_size=224):
     super().__init__()
     self.context, self.late = context, late
-    self.obs_encoder = EfficientNet(3, width)
-    self.goal_encoder = EfficientNet(3 if late else 6, width)
+    self.obs_encoder = EfficientNet(3, width, depth, image_size)
+    self.goal_encoder = EfficientNet(3 if late else 6, width, depth, image_size)
     feat = self.obs_encoder._conv_head.out_channels
     self.compress_obs_enc, self.compress_goal_enc = nn.Linear(feat, d), nn.Linear(feat, d)
     self.decoder = Decoder(d, context + 2, mlp, heads, layers, ff)
@@ -212,3 +215,21 @@ def randomize_batchnorm(module, seed=0):
         m.weight.copy_(0.5 + torch.rand(c, generator=gen))
         m.bias.copy_(0.1 * torch.randn(c, generator=gen))
   return module
+
+
+def calibrate_batchnorm(module, *inputs, seed=0):
+  """Random BN affine parameters, and running statistics measured on `inputs` (one pass in training mode with a
+  cumulative average); returns the module in eval mode. Made-up statistics let the signal of an untrained network
+  fade block by block until every input gives the same output to ~1e-8, and a parity test on that cannot see a
+  wrong conv mapping; measured ones keep every layer's output normalised."""
+  randomize_batchnorm(module, seed)
+  for m in module.modules():
+    if isinstance(m, nn.BatchNorm2d):
+      m.reset_running_stats()
+      m.momentum = None   # cumulative average: after one batch, exactly its statistics
+  with torch.no_grad():
+    module.train()(*inputs)
+  for m in module.modules():
+    if isinstance(m, nn.BatchNorm2d):
+      m.momentum = 0.01
+  return module.eval()
