@@ -63,7 +63,7 @@ def _cmd_bench(args) -> int:
     result = reports.render_benchmark(batch=args.batch)
   elif args.what == "policy":
     from broncho_jax.models import bench_policy
-    result = bench_policy.benchmark_policy()
+    result = bench_policy.benchmark_policy(torch_reference={"auto": None, "on": True, "off": False}[args.torch])
   elif args.what == "runtime":
     from broncho_jax import bench_runtime
     result = bench_runtime.benchmark_runtime([b for b in args.bundle.split(",") if b], steps=args.steps)
@@ -251,6 +251,8 @@ def build_parser() -> argparse.ArgumentParser:
   bench.add_argument("--dit", default=None, help="critic: trained world-model (DiT) run")
   bench.add_argument("--ddim-steps", type=int, default=4)
   bench.add_argument("--batch", type=int, default=64)
+  bench.add_argument("--torch", choices=("auto", "on", "off"), default="auto",
+                     help="policy: time the PyTorch eager baseline beside ours (auto: when torch is importable)")
   bench.set_defaults(fn=_cmd_bench)
   return p
 
