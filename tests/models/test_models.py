@@ -44,12 +44,34 @@ def _randomize_bn(model, seed=0):
 MASK = {"late": "causal", "early": "full"}
 
 
+def _calibrate_bn(model, *inputs, seed=0):
+  """`_randomize_bn`, then the running statistics of `inputs` (one training-mode pass with momentum 0); eval mode.
+  Made-up statistics let an untrained network's signal fade block by block: the tiny agent's logits moved by
+  ~1e-5 (of 0.24) when every input changed, under the tolerances of the streaming tests that use it."""
+  _randomize_bn(model, seed)
+  norms = [m for _, m in nnx.iter_modules(model) if isinstance(m, BatchNorm)]
+  momenta = [m.momentum for m in norms]
+  for m in norms:
+    m.momentum = 0.0
+  model.train()
+  model(*inputs)
+  for m, momentum in zip(norms, momenta):
+    m.momentum = momentum
+  model.eval()
+  return model
+
+
+def _assert_input_dependent(outputs, atol):
+  """Outputs for different inputs differ by far more than a comparison's tolerance: a network whose output
+  ignores its input (an untrained one with made-up BN statistics, to ~1e-8) would pass any equality check."""
+  outputs = np.asarray(outputs).reshape(-1, np.shape(outputs)[-1])
+  assert np.abs(outputs - outputs[:1]).max() > 10 * atol
+
+
 @functools.lru_cache(maxsize=None)
 def _tiny(fusion):
   model = ReactiveAgent(reactive_config("tiny", fusion=fusion, mask=MASK[fusion]), rngs=nnx.Rngs(0))
-  _randomize_bn(model)
-  model.eval()
-  return model
+  return _calibrate_bn(model, _images(7, (4, 2, H, W, 3)), _images(8, (4, H, W, 3)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -120,15 +142,15 @@ def test_padding_modes_give_2x3_and_vints_2x2_maps():
 
 
 def test_gnm_shapes_and_its_history_step_equals_the_forward():
-  model = GNM(gnm_config("tiny"), rngs=nnx.Rngs(0))
-  _randomize_bn(model, seed=1)
-  model.eval()
   frames, goal = _images(0, (3, 2, H, W, 3)), _images(1, (2, H, W, 3))
+  model = _calibrate_bn(GNM(gnm_config("tiny"), rngs=nnx.Rngs(0)), _images(7, (4, 2, H, W, 3)),
+                        _images(8, (4, H, W, 3)), seed=1)
   params = PS.stream_params(model)
   state = PS.init_history_state(params, batch_size=2)
   for t in range(3):
     logits, topk, state = PS.history_step(params, state, frames[t], goal, k=2)
   assert logits.shape == (2, NUM_ACTIONS) and topk.shape == (2, 2)
+  _assert_input_dependent(logits, atol=1e-5)
   np.testing.assert_allclose(logits, _run(model, frames[1:3].swapaxes(0, 1), goal), rtol=1e-4, atol=1e-5)
   gnm6 = nnx.eval_shape(lambda: GNM(gnm_config("paper", context_size=5), rngs=nnx.Rngs(0)))
   assert gnm6.obs_encoder.stem.kernel.shape[2] == 18 and gnm6.goal_encoder.stem.kernel.shape[2] == 21
@@ -252,7 +274,7 @@ def test_stream_step_equals_full_forward_across_goal_change(fusion):
   stream = PS.init_stream_state(params, batch_size=2)
   frames = _images(0, (5, 2, H, W, 3))
   goals = [_images(1, (2, H, W, 3)), _images(2, (2, H, W, 3))]
-  prev = frames[0]
+  prev, seen = frames[0], []
   for t in range(5):
     goal = goals[0] if t < 3 else goals[1]   # the subgoal switches at step 3
     changed = jnp.full((2,), t in (0, 3))
@@ -261,6 +283,8 @@ def test_stream_step_equals_full_forward_across_goal_change(fusion):
     np.testing.assert_allclose(logits, full, rtol=1e-4, atol=1e-5)
     np.testing.assert_array_equal(topk, np.argsort(-np.asarray(logits), axis=-1)[:, :3])
     prev = frames[t]   # the first step pads the history with the first frame itself
+    seen.append(logits)
+  _assert_input_dependent(seen, atol=1e-4)   # wrong cached frames or goals would show
 
 
 def test_late_fusion_keeps_the_cached_goal_until_it_changes():
@@ -349,11 +373,6 @@ def test_torch_parity_whole_vint_network(tref, fusion):
   got = PS.full_forward_logits(PS.stream_params(model), obs, goal)   # folded BN, as the runtime runs it
   np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-4)
 
-
-def _assert_input_dependent(logits, atol):
-  """The two samples' logits differ by far more than the parity tolerance: a network whose output ignores its
-  input (as an untrained one with made-up BN statistics does, to ~1e-8) would pass any parity check."""
-  assert np.abs(logits[0] - logits[1]).max() > 10 * atol
 
 
 def test_torch_parity_gnm(tref):
