@@ -18,6 +18,7 @@ from broncho_jax.models import torch_import as TI
 from broncho_jax.models.layers import BatchNorm, Dense, matmul, quantize_int8
 from broncho_jax.models.gnm import GNM, build_policy, gnm_config
 from broncho_jax.models.reactive import ActionHead, ReactiveAgent, ReactiveConfig, count_params, reactive_config
+from tests.model_helpers import assert_input_dependent, calibrate_bn, randomize_bn
 
 H, W = 64, 85
 
@@ -26,52 +27,15 @@ def _images(seed, shape):
   return jax.random.uniform(jax.random.key(seed), shape, jnp.float32)
 
 
-def _randomize_bn(model, seed=0):
-  """Non-trivial running statistics and affine BN parameters (init values would hide folding mistakes)."""
-  rng = np.random.default_rng(seed)
-  for _, m in nnx.iter_modules(model):
-    if isinstance(m, BatchNorm):
-      c = m.mean.shape[0]
-      # device_put, not jnp.asarray: the latter compiles a conversion per new shape.
-      for var, value in ((m.mean, 0.1 * rng.standard_normal(c)), (m.var, 0.5 + rng.random(c)),
-                         (m.scale, 0.5 + rng.random(c)), (m.bias, 0.1 * rng.standard_normal(c))):
-        var.set_value(jax.device_put(value.astype(np.float32)))
-  return model
-
-
 # The streaming tests run late fusion with the causal mask and early fusion with the full one, so that together
 # they cover both masks; each model and its jitted forward are built once and shared (compiles dominate).
 MASK = {"late": "causal", "early": "full"}
 
 
-def _calibrate_bn(model, *inputs, seed=0):
-  """`_randomize_bn`, then the running statistics of `inputs` (one training-mode pass with momentum 0); eval mode.
-  Made-up statistics let an untrained network's signal fade block by block: the tiny agent's logits moved by
-  ~1e-5 (of 0.24) when every input changed, under the tolerances of the streaming tests that use it."""
-  _randomize_bn(model, seed)
-  norms = [m for _, m in nnx.iter_modules(model) if isinstance(m, BatchNorm)]
-  momenta = [m.momentum for m in norms]
-  for m in norms:
-    m.momentum = 0.0
-  model.train()
-  model(*inputs)
-  for m, momentum in zip(norms, momenta):
-    m.momentum = momentum
-  model.eval()
-  return model
-
-
-def _assert_input_dependent(outputs, atol):
-  """Outputs for different inputs differ by far more than a comparison's tolerance: a network whose output
-  ignores its input (an untrained one with made-up BN statistics, to ~1e-8) would pass any equality check."""
-  outputs = np.asarray(outputs).reshape(-1, np.shape(outputs)[-1])
-  assert np.abs(outputs - outputs[:1]).max() > 10 * atol
-
-
 @functools.lru_cache(maxsize=None)
 def _tiny(fusion):
   model = ReactiveAgent(reactive_config("tiny", fusion=fusion, mask=MASK[fusion]), rngs=nnx.Rngs(0))
-  return _calibrate_bn(model, _images(7, (4, 2, H, W, 3)), _images(8, (4, H, W, 3)))
+  return calibrate_bn(model, _images(7, (4, 2, H, W, 3)), _images(8, (4, H, W, 3)))
 
 
 @functools.lru_cache(maxsize=None)
@@ -143,14 +107,14 @@ def test_padding_modes_give_2x3_and_vints_2x2_maps():
 
 def test_gnm_shapes_and_its_history_step_equals_the_forward():
   frames, goal = _images(0, (3, 2, H, W, 3)), _images(1, (2, H, W, 3))
-  model = _calibrate_bn(GNM(gnm_config("tiny"), rngs=nnx.Rngs(0)), _images(7, (4, 2, H, W, 3)),
+  model = calibrate_bn(GNM(gnm_config("tiny"), rngs=nnx.Rngs(0)), _images(7, (4, 2, H, W, 3)),
                         _images(8, (4, H, W, 3)), seed=1)
   params = PS.stream_params(model)
   state = PS.init_history_state(params, batch_size=2)
   for t in range(3):
     logits, topk, state = PS.history_step(params, state, frames[t], goal, k=2)
   assert logits.shape == (2, NUM_ACTIONS) and topk.shape == (2, 2)
-  _assert_input_dependent(logits, atol=1e-5)
+  assert_input_dependent(logits, atol=1e-5)
   np.testing.assert_allclose(logits, _run(model, frames[1:3].swapaxes(0, 1), goal), rtol=1e-4, atol=1e-5)
   gnm6 = nnx.eval_shape(lambda: GNM(gnm_config("paper", context_size=5), rngs=nnx.Rngs(0)))
   assert gnm6.obs_encoder.stem.kernel.shape[2] == 18 and gnm6.goal_encoder.stem.kernel.shape[2] == 21
@@ -191,7 +155,7 @@ def test_batchnorm_folding_keeps_inference_outputs():
   """On one expanding MBConv block (every ConvBN kind but the stem); the streaming tests below compare a
   folded whole network with the unfolded one as well."""
   net = _StemAndBlock()
-  _randomize_bn(net, seed=3)
+  randomize_bn(net, seed=3)
   net.eval()
   folded = E.fold_batchnorm(net)
   assert not any(isinstance(m, BatchNorm) for _, m in nnx.iter_modules(folded))
@@ -284,7 +248,7 @@ def test_stream_step_equals_full_forward_across_goal_change(fusion):
     np.testing.assert_array_equal(topk, np.argsort(-np.asarray(logits), axis=-1)[:, :3])
     prev = frames[t]   # the first step pads the history with the first frame itself
     seen.append(logits)
-  _assert_input_dependent(seen, atol=1e-4)   # wrong cached frames or goals would show
+  assert_input_dependent(seen, atol=1e-4)   # wrong cached frames or goals would show
 
 
 def test_late_fusion_keeps_the_cached_goal_until_it_changes():
@@ -369,7 +333,7 @@ def test_torch_parity_whole_vint_network(tref, fusion):
   model.eval()
   with torch.no_grad():
     want = tnet(t_obs, _nchw(torch, goal)).numpy()
-  _assert_input_dependent(want, atol=2e-4)
+  assert_input_dependent(want, atol=2e-4)
   got = PS.full_forward_logits(PS.stream_params(model), obs, goal)   # folded BN, as the runtime runs it
   np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-4)
 
@@ -391,5 +355,5 @@ def test_torch_parity_gnm(tref):
   model.eval()
   with torch.no_grad():
     want = tnet(t_obs, _nchw(torch, goal)).numpy()
-  _assert_input_dependent(want, atol=1e-4)
+  assert_input_dependent(want, atol=1e-4)
   np.testing.assert_allclose(_run(model, obs, goal), want, rtol=1e-3, atol=1e-4)

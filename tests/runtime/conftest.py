@@ -94,8 +94,9 @@ def mem_bundle(tmp_path_factory):
   """A bundle of an in-memory tiny late-fusion model (no checkpoint: cheaper) for tests of the runtime."""
   from broncho_jax.models import reactive
   cfg = configs.load_config("experiments/reactive.py:tiny,fusion=late")
+  from tests.model_helpers import calibrate_bn
   model = reactive.ReactiveAgent(reactive.ReactiveConfig.from_dict(cfg.model.to_dict()), rngs=nnx.Rngs(0))
-  model.eval()
+  calibrate_bn(model, np.stack([frames(4, 21), frames(4, 22)], 1), frames(4, 23))   # logits that move with frames
   out = str(tmp_path_factory.mktemp("bundles") / "mem")
   export.export_bundle("", out, model=model, config=cfg)
   return out

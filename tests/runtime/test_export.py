@@ -13,6 +13,7 @@ from broncho_jax import actions as A, configs, export
 from broncho_jax.eval import policies
 from broncho_jax.models import gnm, policy_step as PS, reactive
 from broncho_jax.runtime import bundle as bundle_lib
+from tests.model_helpers import assert_input_dependent, calibrate_bn
 from tests.runtime.conftest import frames, read_manifest
 
 
@@ -81,7 +82,7 @@ def test_early_fusion_and_symbolic_batch(tmp_path):
   """Early fusion (goal encoder sees the frame: nothing cached) exported with a symbolic batch, run at B=3."""
   cfg = configs.load_config("experiments/reactive.py:tiny,fusion=early")
   model = reactive.ReactiveAgent(reactive.ReactiveConfig.from_dict(cfg.model.to_dict()), rngs=nnx.Rngs(3))
-  model.eval()
+  calibrate_bn(model, np.stack([frames(4, 11), frames(4, 12)], 1), frames(4, 13))
   out = str(tmp_path / "early")
   man = export.export_bundle("", out, model=model, config=cfg, batch_size="b")
   assert man["functions"]["policy_step"]["inputs"]["frame"]["shape"][0] == "b"
@@ -93,6 +94,7 @@ def test_early_fusion_and_symbolic_batch(tmp_path):
   obs, goals = frames(3, 5), frames(3, 6)
   logits, topk, _ = exported.call(weights, state._asdict(), obs, goals, np.ones(3, bool))
   ref_logits, ref_topk, _ = PS.stream_step(params, state, obs, goals, np.ones(3, bool))
+  assert_input_dependent(ref_logits, atol=1e-5)
   np.testing.assert_allclose(np.asarray(logits), np.asarray(ref_logits), rtol=1e-5, atol=1e-5)
   np.testing.assert_array_equal(np.asarray(topk), np.asarray(ref_topk))
   # The same bundle loads in the runtime and steps at batch 1.
@@ -113,11 +115,14 @@ def test_gnm_history_step_export(tmp_path):
   params = PS.stream_params(model)
   state = PS.init_history_state(params)
   obs, goal = frames(3, 9), frames(1, 10)[0]
+  seen = []
   for t in range(3):
     got, got_topk = b.policy.step(obs[t], goal, t == 0)
     ref, ref_topk, state = PS.history_step(params, state, obs[t][None], goal[None])
     np.testing.assert_allclose(got, np.asarray(ref[0]), rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(got_topk, np.asarray(ref_topk[0]))
+    seen.append(got)
+  assert_input_dependent(seen, atol=1e-5)
 
 
 def test_export_refuses_an_unknown_task_and_an_existing_bundle(tiny_run, tiny_bundle, tmp_path):
