@@ -35,7 +35,7 @@ def calibrate_bn(model, *inputs, seed=0):
   for m in norms:
     m.momentum = 0.0
   model.train()
-  model(*inputs)
+  nnx.jit(lambda m, *x: m(*x))(model, *inputs)   # jitted: eagerly, one tiny agent's pass took 65 s here
   for m, momentum in zip(norms, momenta):
     m.momentum = momentum
   model.eval()
