@@ -204,7 +204,8 @@ class GNM(nn.Module):
 
 
 def randomize_batchnorm(module, seed=0):
-  """Non-trivial BN statistics and affine parameters, so that a wrong mapping cannot pass."""
+  """Non-trivial BN statistics and affine parameters. Enough for one block; a whole untrained network needs
+  `calibrate_batchnorm`, or its signal fades before the output."""
   gen = torch.Generator().manual_seed(seed)
   with torch.no_grad():
     for m in module.modules():

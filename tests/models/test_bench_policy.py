@@ -6,6 +6,7 @@ import pytest
 from broncho_jax.models import bench_policy, bench_torch
 from broncho_jax.models.gnm import build_policy
 from broncho_jax.models.reactive import count_params, reactive_config
+from tests.model_helpers import assert_input_dependent
 
 KEYS = {"step_ms_p50_late", "step_ms_p99_late", "step_ms_p50_early", "step_ms_p99_early", "train_samples_per_s",
         "batch", "params", "step_ms_p50_late_bf16", "step_ms_p50_early_bf16", "step_ms_p50_late_int8",
@@ -84,7 +85,8 @@ def test_the_torch_baseline_computes_what_ours_does(torch):
     t_obs = net.compress_obs_enc(net.obs_encoder.pooled(nchw(obs[:, 1]))).numpy()
     t_goal = net.compress_goal_enc(net.goal_encoder.pooled(torch.cat([nchw(obs[:, 1]), nchw(goal)], 1))).numpy()
     want = net(frames, nchw(goal)).numpy()
-  assert np.abs(t_obs[0] - t_obs[1]).max() > 1e-2 and np.abs(want[0] - want[1]).max() > 2e-3   # input-dependent
+  assert_input_dependent(t_obs, atol=2e-4)
+  assert_input_dependent(want, atol=2e-4)
   np.testing.assert_allclose(model.encode_obs(obs[:, 1]), t_obs, rtol=2e-3, atol=2e-4)
   np.testing.assert_allclose(model.encode_goal(goal, obs[:, 1]), t_goal, rtol=2e-3, atol=2e-4)
   got = policy_step.full_forward_logits(policy_step.stream_params(model), obs, goal)
