@@ -1,6 +1,6 @@
 """The one action enum and the robot's step sizes, shared by every part of the project.
 
-Order is fixed (DESIGN.md): models emit logits in this order, datasets store these integers,
+Order is fixed (docs/architecture.md, "Shared facts"): models emit logits in this order, datasets store these integers,
 the runtime's serial protocol and the LLM schema map to these names.
 """
 from __future__ import annotations

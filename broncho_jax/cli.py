@@ -26,10 +26,10 @@ def _print(result: dict, as_json: bool) -> None:
 
 def _cmd_demo(args) -> int:
   if args.sim_only:
-    from broncho_jax import demo
+    from broncho_jax.workflows import demo_sim as demo
     summary = demo.run_demo(args.out, target=args.targets.split(",")[0])
   else:
-    from broncho_jax import demo_pipeline
+    from broncho_jax.workflows import demo as demo_pipeline
     summary = demo_pipeline.run_demo(args.out, tuple(args.targets.split(",")), scale=args.scale, steps=args.steps)
   _emit(json.dumps(summary, indent=2, default=str))
   return 0
@@ -59,19 +59,19 @@ def _cmd_sim(args) -> int:
 
 def _cmd_bench(args) -> int:
   if args.what == "render":
-    from broncho_jax.sim import reports
-    result = reports.render_benchmark(batch=args.batch)
+    from broncho_jax.bench import render as bench_render
+    result = bench_render.render_benchmark(batch=args.batch)
   elif args.what == "policy":
-    from broncho_jax.models import bench_policy
+    from broncho_jax.bench import policy as bench_policy
     result = bench_policy.benchmark_policy(torch_reference={"auto": None, "on": True, "off": False}[args.torch])
   elif args.what == "runtime":
-    from broncho_jax import bench_runtime
+    from broncho_jax.bench import runtime as bench_runtime
     result = bench_runtime.benchmark_runtime([b for b in args.bundle.split(",") if b], steps=args.steps)
   elif args.what == "data":
-    from broncho_jax import bench
+    from broncho_jax.bench import data as bench
     result = bench.data_benchmark()
   elif args.what == "critic":
-    from broncho_jax import bench_critic
+    from broncho_jax.bench import critic as bench_critic
     result = bench_critic.benchmark_critic(args.vae, args.dit, ddim_steps=args.ddim_steps)
   else:
     raise SystemExit(f"unknown benchmark {args.what!r}")
@@ -111,13 +111,13 @@ def _cmd_eval(args) -> int:
 
 def _cmd_export(args) -> int:
   from broncho_jax import export
+  critic = None
   if args.critic_dit:
-    from broncho_jax.agents import critic
-    critic.use_world_model(args.critic_vae, args.critic_dit, ddim_steps=args.critic_ddim_steps)
-    args.include_critic = True
+    from broncho_jax.export import critic as critic_export
+    critic = critic_export.load_critic(args.critic_vae, args.critic_dit, ddim_steps=args.critic_ddim_steps)
   batch = "b" if args.batch == "b" else int(args.batch)
   manifest = export.export_bundle(args.workdir, args.out, platforms=tuple(args.platforms.split(",")),
-                                  batch_size=batch, overwrite=args.overwrite, include_critic=args.include_critic,
+                                  batch_size=batch, overwrite=args.overwrite, critic=critic,
                                   quantize=args.quantize)
   _emit(json.dumps({"bundle": args.out, "files": sorted(manifest.get("files", {})),
                     "format_version": manifest.get("format_version")}))
@@ -140,10 +140,79 @@ def _cmd_run(args) -> int:
   return 0 if summary.get("stop_reason") is not None or summary.get("reached") is not None else 1
 
 
-def _cmd_sweep(args) -> int:
-  from broncho_jax import launch_sweep
-  _emit(json.dumps(launch_sweep.run_from_args(args)))
+def _cmd_job(args) -> int:
+  """The subcommands whose module brings its own arguments (`add_arguments`) and entry (`run_from_args`)."""
+  import importlib
+  _emit(json.dumps(importlib.import_module(_JOBS[args.cmd][0]).run_from_args(args), default=str))
   return 0
+
+
+# ------------------------------------------------------------------------------------------ job arguments
+# Defined here, not in the job modules, so that building the parser imports no training library (`broncho run`
+# must start without flax).
+def _flight_report_arguments(ap: argparse.ArgumentParser) -> None:
+  ap.add_argument("--run", required=True, help="a reactive or GNM run directory (config.json + checkpoints)")
+  ap.add_argument("--max-steps", type=int, default=400)
+  ap.add_argument("--targets", default="", help="comma-separated (default: the 17 segmental targets)")
+  ap.add_argument("--json", default="", help="also write the whole report here")
+  ap.add_argument("--quantize", default=None, choices=("float32", "bf16", "int8"),
+                  help="fly the exported step's weights in this format (default: the training model as trained)")
+
+def _dagger_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("--run", required=True, help="trained reactive/GNM work directory")
+  p.add_argument("--out", required=True, help="root directory of the recorded episodes (must not hold them yet)")
+  p.add_argument("--trees", default="1,2,3,4", help="phantom-family tree seeds (comma-separated)")
+  p.add_argument("--beta", type=float, default=0.0, help="chance per step of executing the expert's action")
+  p.add_argument("--max-steps", type=int, default=250)
+  p.add_argument("--seed", type=int, default=0)
+
+def _style_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("--workdir", required=True, help="CycleGAN training work directory")
+  p.add_argument("--explore", required=True, help="built exploration dataset directory")
+  p.add_argument("--n", type=int, default=256, help="held-out triplets to score")
+  p.add_argument("--out-dir", default=None, help="default: the work directory")
+  p.add_argument("--lpips-net", default="alex")
+  p.add_argument("--no-progress", action="store_true")
+
+def _synth_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("--cyclegan", required=True, help="CycleGAN training work directory (config.json + checkpoints)")
+  p.add_argument("--explore", required=True, help="built exploration dataset directory (with dataset_info.json)")
+  p.add_argument("--data-dir", required=True)
+  p.add_argument("--batch-size", type=int, default=32)
+  p.add_argument("--no-progress", action="store_true")
+
+def _scaling_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("--workdir", required=True)
+  p.add_argument("--data-dir", required=True, help="where the demos/benchmark datasets were built")
+  p.add_argument("--synthetic", required=True, help="path of the synthetic dataset (`broncho synthesize`)")
+  p.add_argument("--untranslated", default="", help="optional control: synthesis with the identity (raw goals)")
+  p.add_argument("--scale", type=float, default=0.5)
+  p.add_argument("--steps", type=int, default=400)
+  p.add_argument("--batch-size", type=int, default=32)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--no-progress", action="store_true")
+
+
+def _sweep_arguments(p: argparse.ArgumentParser) -> None:
+  from broncho_jax.workflows import sweep   # standard library only at import
+  sweep.add_arguments(p)
+
+
+# name -> (module with run_from_args(args), help, the parser's arguments)
+_JOBS = {
+    "sweep": ("broncho_jax.workflows.sweep", "expand an experiment's sweep() into runs (local, SLURM array, k8s "
+              "JobSets)", _sweep_arguments),
+    "flight-report": ("broncho_jax.eval.flight_report", "a trained run flown to the held-out phantom's targets, "
+                      "every action scored against the expert", _flight_report_arguments),
+    "dagger": ("broncho_jax.workflows.dagger", "DAgger: a trained agent flies training phantoms, the expert labels "
+               "the visited states (recorded episodes)", _dagger_arguments),
+    "synthesize": ("broncho_jax.workflows.synthesis", "synthetic phantom instances from a trained CycleGAN run",
+                   _synth_arguments),
+    "style-eval": ("broncho_jax.eval.style_transfer", "CycleGAN translation quality vs the true virtual view "
+                   "(SSIM, LPIPS)", _style_arguments),
+    "data-scaling": ("broncho_jax.workflows.data_scaling", "the data-scaling ablation (paper Fig. S14)",
+                     _scaling_arguments),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -202,8 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
   ex.add_argument("--overwrite", action="store_true")
   ex.add_argument("--quantize", default="float32", choices=("float32", "bf16", "int8"),
                   help="weight format of the exported step (int8: the head's Dense layers and wide pointwise convs)")
-  ex.add_argument("--include-critic", action="store_true", help="also export the world-model critic decision")
-  ex.add_argument("--critic-dit", default=None, help="world-model (DiT) run of the critic (implies --include-critic)")
+  ex.add_argument("--critic-dit", default=None, help="world-model (DiT) run of the critic, exported beside the policy")
   ex.add_argument("--critic-vae", default=None, help="VAE run of the critic (default: the DiT run's own)")
   ex.add_argument("--critic-ddim-steps", type=int, default=4)
   ex.set_defaults(fn=_cmd_export)
@@ -237,10 +305,10 @@ def build_parser() -> argparse.ArgumentParser:
   ev.add_argument("--no-progress", action="store_true", help="accepted for sweep launchers; trials log at INFO")
   ev.set_defaults(fn=_cmd_eval)
 
-  sweep = sub.add_parser("sweep", help="expand an experiment's sweep() into runs (local, SLURM array, k8s JobSets)")
-  from broncho_jax import launch_sweep  # argparse only; the sweep logic loads lazily
-  launch_sweep.add_arguments(sweep)
-  sweep.set_defaults(fn=_cmd_sweep)
+  for name, (_, text, add_arguments) in _JOBS.items():
+    job = sub.add_parser(name, help=text)
+    add_arguments(job)
+    job.set_defaults(fn=_cmd_job)
 
   bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
   bench.add_argument("what", choices=("render", "policy", "runtime", "data", "critic"))

@@ -22,14 +22,14 @@ What is transformed, and why:
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import cv2
 import numpy as np
 
 from broncho_jax.actions import Action
-from broncho_jax.sim.camera import MODEL_HEIGHT, MODEL_WIDTH
+from broncho_jax.configs.inputs import AugmentParams  # noqa: F401  (re-exported)
+from broncho_jax.constants import FRAME_HEIGHT, FRAME_WIDTH
 
 FRAME_KEYS = ("obs", "context", "future")  # stacks of camera frames (T, H, W, 3)
 _HFLIP = np.arange(len(Action))
@@ -39,35 +39,14 @@ _VFLIP[[Action.UP, Action.DOWN]] = [Action.DOWN, Action.UP]
 _LUMA = np.asarray([0.299, 0.587, 0.114], np.float32)
 
 
-@dataclasses.dataclass(frozen=True)
-class AugmentParams:
-  """Strengths (0 disables a term). Photometric terms are half-widths of uniform draws."""
-  brightness: float = 0.08      # additive, fraction of full scale
-  contrast: float = 0.15        # multiplicative about the frame mean: 1 +- contrast
-  saturation: float = 0.15      # blend with luma: 1 +- saturation
-  gamma: float = 0.15           # exponent exp(+-gamma)
-  rotate_deg: float = 3.0
-  scale: float = 0.03           # zoom 1 +- scale
-  translate_px: float = 2.0     # at 85x64
-  hflip_p: float = 0.5
-  # Off by default: bronchoscopy keeps anterior up (the trachea's membranous wall below), so an up-down mirror
-  # makes views the robot never sees, while a left-right mirror stays a plausible (mirrored) airway.
-  vflip_p: float = 0.0
-  affine_goal: bool = False
-
-  @classmethod
-  def from_config(cls, cfg) -> "AugmentParams":
-    return cls(**{f.name: type(f.default)(cfg[f.name]) for f in dataclasses.fields(cls) if f.name in cfg})
-
-
 def fit_model_size(frames: np.ndarray) -> np.ndarray:
   """Resizes (..., H, W, 3) uint8 frames to the model's 64x85 if they were stored at another size."""
-  if frames.shape[-3:-1] == (MODEL_HEIGHT, MODEL_WIDTH):
+  if frames.shape[-3:-1] == (FRAME_HEIGHT, FRAME_WIDTH):
     return frames
-  shrink = frames.shape[-3] > MODEL_HEIGHT or frames.shape[-2] > MODEL_WIDTH
+  shrink = frames.shape[-3] > FRAME_HEIGHT or frames.shape[-2] > FRAME_WIDTH
   interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR  # area averaging avoids aliasing when shrinking
   flat = frames.reshape((-1,) + frames.shape[-3:])
-  out = np.stack([cv2.resize(f, (MODEL_WIDTH, MODEL_HEIGHT), interpolation=interp) for f in flat])
+  out = np.stack([cv2.resize(f, (FRAME_WIDTH, FRAME_HEIGHT), interpolation=interp) for f in flat])
   return out.reshape(frames.shape[:-3] + out.shape[1:])
 
 

@@ -28,7 +28,9 @@ from typing import Any, Iterator
 import numpy as np
 from tqdm import tqdm
 
-from data_pipeline import builders, corpus, generate, recorded, schema, tfds_io
+from broncho_jax.formats import recorded
+from broncho_jax.configs.datasets import dataset_path  # noqa: F401  (re-exported)
+from data_pipeline import builders, corpus, generate, schema, tfds_io
 
 GENERATOR_VERSION = "3"   # bump when generation changes what a shard of the same plan contains (2: keyframe subgoals,
                           # 3: keyframes right after a turn)
@@ -129,14 +131,6 @@ def _write(builder_cls, config: tfds_io.StepBuilderConfig, data_dir: str):
 
 def _dataset_dir(builder_cls, config_name: str, data_dir: str) -> str:
   return os.path.join(data_dir, builder_cls.name, config_name, str(builder_cls.VERSION))
-
-
-def dataset_path(dataset: str, scale: float, data_dir: str, seed: int = 0) -> str:
-  """Where `build(dataset, scale, data_dir, seed=seed)` writes (or wrote) a generated dataset."""
-  spec = corpus.spec(dataset)
-  if spec.family == "user":
-    raise ValueError("user datasets are named after their source directory; use build_user's returned path")
-  return _dataset_dir(builders.BUILDERS[spec.family], corpus.config_name(dataset, scale, seed), data_dir)
 
 
 def _result(dataset: str, path: str, t0: float, reused: bool) -> dict[str, Any]:

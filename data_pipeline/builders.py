@@ -12,6 +12,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from broncho_jax.configs.datasets import BUILDER_NAMES
 from data_pipeline import schema, tfds_io
 
 
@@ -26,7 +27,7 @@ class Demonstrations(tfds_io.StepDatasetBuilder, skip_registration=True):
   subgoal index, contact. Flights start off-centre and tilted, and random bursts perturb them, so the
   expert's recoveries are in the data and the state distribution is wider than one path per target.
   """
-  name = "broncho_demonstrations"
+  name = BUILDER_NAMES["demonstrations"]
 
 
 class OfflineBenchmark(tfds_io.StepDatasetBuilder, skip_registration=True):
@@ -38,7 +39,7 @@ class OfflineBenchmark(tfds_io.StepDatasetBuilder, skip_registration=True):
   1-4 members and no diametrically opposed pair (checked when generated); `action` is the expert's
   single label, `acceptable` the benchmark's ground truth (a prediction in the set is correct).
   """
-  name = "broncho_benchmark"
+  name = BUILDER_NAMES["benchmark"]
 
 
 class UserEpisodes(tfds_io.StepDatasetBuilder, skip_registration=True):
@@ -48,7 +49,7 @@ class UserEpisodes(tfds_io.StepDatasetBuilder, skip_registration=True):
   size are resized to the model input (64x85). Steps without a recorded acceptable set accept only the
   recorded action; unknown poses are NaN and unknown generations -1.
   """
-  name = "broncho_user_episodes"
+  name = BUILDER_NAMES["user"]
 
 
 def triplet_records(ep: dict[str, Any], episode_id: int) -> Iterator[dict[str, Any]]:
@@ -77,7 +78,7 @@ class ExplorationTriplets(tfds_io.StepDatasetBuilder, skip_registration=True):
   order (the post frame of record i is the pre frame of record i+1). `acceptable` is the set of actions
   toward the post-action pose; it contains the action unless the wall blocked the motion completely.
   """
-  name = "broncho_exploration"
+  name = BUILDER_NAMES["exploration"]
 
   def _features(self):
     return schema.tfds_triplet_features()

@@ -31,39 +31,11 @@ import math
 from typing import Any, Sequence
 
 import grain
-import ml_collections
 import numpy as np
-from ml_collections import config_dict
 
+from broncho_jax.configs.inputs import policy_input_config as default_config  # noqa: F401  (re-exported)
 from data_pipeline import augment
 from data_pipeline.sources import StepSource, WindowSource
-
-
-def default_config() -> ml_collections.ConfigDict:
-  """The input section of a training config (`config.input`), with the defaults trainers start from."""
-  c = ml_collections.ConfigDict()
-  c.kind = "policy"              # "policy": (history, goal) -> action; "world_model": context/future windows
-  # Mixture components: {name, path (a built step dataset directory), weight}; the paper's kinds are
-  # phantom_manual, phantom_synthetic, real_goal, exvivo, invivo. Ablations are weight changes; weight 0 drops
-  # a component. As a flag: --config.input.mixture='[{"name": ..., "path": ..., "weight": 1}]'.
-  c.mixture = [{"name": "phantom_manual", "path": "", "weight": 1.0}]
-  c.batch_size = 32              # rows per batch on each host (global batch = batch_size * process count)
-  c.history = 1                  # P: past frames per policy example (P+1 frames, oldest first)
-  c.context = 1                  # world model: h (h+1 context frames)
-  c.horizon = 5                  # world model: K future frames and K executed actions
-  c.val_fraction = 0.1           # share of trajectories (not steps) held out as validation
-  c.split_salt = ""              # change to draw a different trajectory split
-  c.seed = 0                     # shuffle and augmentation seed (a run's config.seed by default)
-  c.shuffle = True
-  c.num_epochs = config_dict.placeholder(int)   # None: repeat forever (trainers count steps)
-  c.workers = 0                  # grain mp_prefetch processes; 0 was fastest on a 2-core CPU
-  c.worker_buffer = 2            # batches buffered per worker
-  c.read_threads = 2             # threads computing batches in each process (OpenCV releases the GIL)
-  c.read_buffer = 8              # batches prefetched by those threads
-  c.shard_index = config_dict.placeholder(int)  # None: jax.process_index()
-  c.shard_count = config_dict.placeholder(int)  # None: jax.process_count()
-  c.augment = ml_collections.ConfigDict({"enabled": True, **augment.AugmentParams().__dict__})
-  return c
 
 
 def mixture_entries(config) -> list[dict[str, Any]]:

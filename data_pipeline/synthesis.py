@@ -6,7 +6,7 @@ label = the executed action), because the executed action is what leads from the
 the goal. Written as a step dataset of the shared schema (domain `phantom_synthetic`, source `cyclegan`), so
 the grain pipeline mixes it in like any other component:
 
-  python -m data_pipeline.synthesis --cyclegan runs/cyclegan_small \
+  broncho synthesize --cyclegan runs/cyclegan_small \
       --explore data/broncho_exploration/phantom-scale0p5-seed0/1.0.0 --data-dir data
   # then: --config.input.mixture='[..., {"name": "phantom_synthetic", "path": "<printed path>", "weight": 1}]'
 
@@ -18,16 +18,16 @@ and the rollout is cut there into separate episodes that share its trajectory id
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
-import hashlib
 import json
 import os
 import sys
 from typing import Any, Callable, Iterator
 
 import numpy as np
+from tqdm import tqdm
 
+from broncho_jax.configs.datasets import BUILDER_NAMES
 from data_pipeline import schema, tfds_io
 
 SOURCE = "cyclegan"
@@ -42,7 +42,7 @@ class SyntheticInstances(tfds_io.StepDatasetBuilder, skip_registration=True):
   toward the post-action pose, the pre-action pose, generation and contact. Domain `phantom_synthetic`.
   Config names are `<exploration config>-<generator tag>`.
   """
-  name = "broncho_synthetic"
+  name = BUILDER_NAMES["synthetic"]
 
 
 def read_triplets(explore_path: str) -> tuple[list[dict], dict[str, np.ndarray]]:
@@ -62,6 +62,19 @@ def read_triplets(explore_path: str) -> tuple[list[dict], dict[str, np.ndarray]]
                                                         "episode_id", "step_index")},
   }
   return table, fields
+
+
+def translate_all(translate: Callable[[np.ndarray], np.ndarray], images: np.ndarray, batch_size: int = 32,
+                  progress: bool = True, desc: str = "translate") -> np.ndarray:
+  """uint8 frames through a batched translator in fixed-size batches (the last one padded: one compile)."""
+  out = []
+  for start in tqdm(range(0, len(images), batch_size), desc=desc, disable=not progress):
+    chunk = images[start:start + batch_size]
+    pad = batch_size - len(chunk)
+    if pad:
+      chunk = np.concatenate([chunk, np.repeat(chunk[-1:], pad, axis=0)])
+    out.append(np.asarray(translate(chunk))[:batch_size - pad])
+  return np.concatenate(out)
 
 
 def synthetic_episodes(table: list[dict], fields: dict[str, np.ndarray], goals: np.ndarray,
@@ -110,7 +123,6 @@ def synthesize(explore_path: str, translate: Callable[[np.ndarray], np.ndarray],
   """Translates every post frame of `explore_path` with `translate` (uint8 batch -> uint8 batch, jitted) and
   writes the synthetic dataset under `data_dir`; returns {path, instances, episodes, dropped_blocked, ...}.
   An existing complete dataset of the same name is reused."""
-  from broncho_jax.eval.style_transfer_eval import translate_all
   explore_config = os.path.basename(os.path.dirname(os.path.normpath(explore_path)))
   config_name = f"{explore_config}-{tag}"
   path = os.path.join(data_dir, SyntheticInstances.name, config_name, str(SyntheticInstances.VERSION))
@@ -140,34 +152,3 @@ def synthesize(explore_path: str, translate: Callable[[np.ndarray], np.ndarray],
     builder = tfds_io.build_step_dataset(SyntheticInstances, config, data_dir)
   return {"path": builder.data_dir, "instances": stats["kept"], "episodes": stats["runs"],
           "dropped_blocked": stats["dropped_blocked"], "reused": False}
-
-
-def synthesize_from_workdir(cyclegan_workdir: str, explore_path: str, data_dir: str, *, batch_size: int = 32,
-                            progress: bool = True) -> dict[str, Any]:
-  """`synthesize` with the latest checkpoint of a CycleGAN training run (tag: run name, step, path hash)."""
-  from broncho_jax.train.tasks import cyclegan as task_lib
-  model, step = task_lib.restore_model(cyclegan_workdir)
-  digest = hashlib.sha1(os.path.abspath(cyclegan_workdir).encode()).hexdigest()[:6]
-  name = "".join(c if c.isalnum() else "_" for c in os.path.basename(os.path.normpath(cyclegan_workdir)))
-  tag = f"{name}_step{step}_{digest}"
-  return synthesize(explore_path, task_lib.make_translate_fn(model), data_dir, tag, batch_size=batch_size,
-                    progress=progress, extra_metadata={"cyclegan_workdir": os.path.abspath(cyclegan_workdir),
-                                                       "cyclegan_step": step})
-
-
-def main(argv: list[str] | None = None) -> int:
-  p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-  p.add_argument("--cyclegan", required=True, help="CycleGAN training work directory (config.json + checkpoints)")
-  p.add_argument("--explore", required=True, help="built exploration dataset directory (with dataset_info.json)")
-  p.add_argument("--data-dir", required=True)
-  p.add_argument("--batch-size", type=int, default=32)
-  p.add_argument("--no-progress", action="store_true")
-  args = p.parse_args(argv)
-  res = synthesize_from_workdir(args.cyclegan, args.explore, args.data_dir, batch_size=args.batch_size,
-                                progress=not args.no_progress)
-  print(json.dumps(res))
-  return 0
-
-
-if __name__ == "__main__":
-  sys.exit(main())

@@ -27,28 +27,12 @@ import re
 from typing import Any, Sequence
 
 import grain
-import ml_collections
 import numpy as np
 
+from broncho_jax.configs.inputs import unpaired_input_config as default_config  # noqa: F401  (re-exported)
 from data_pipeline import augment, schema, sources, tfds_io
 
 _POSE_FIELDS = ("observation/pose", "pre/pose", "post/pose")
-
-
-def default_config() -> ml_collections.ConfigDict:
-  """The input section of a CycleGAN config (`config.input`)."""
-  c = ml_collections.ConfigDict()
-  c.real = [{"path": "", "field": "pre/image", "unique": False, "render": ""}]
-  c.virtual = [{"path": "", "field": "observation/goal", "unique": True, "render": ""}]
-  c.split = "train"              # side of the trajectory split the frames come from ("all" for everything)
-  c.val_fraction = 0.1
-  c.split_salt = ""
-  c.batch_size = 1               # Zhu et al. train with batch 1
-  c.seed = 0
-  c.flip = True                  # random horizontal flips (the reference's --no_flip off)
-  c.read_threads = 1             # frames are in memory: a batch is a gather, one thread is plenty
-  c.read_buffer = 4
-  return c
 
 
 # ------------------------------------------------------------------------------------------ reading frames
@@ -206,3 +190,21 @@ def make_pipeline(config, real: np.ndarray | None = None, virtual: np.ndarray | 
   ds = ds.batch(int(config.batch_size), drop_remainder=True)
   return ds.to_iter_dataset(grain.ReadOptions(num_threads=int(config.read_threads),
                                               prefetch_buffer_size=int(config.read_buffer)))
+
+
+def paired_frames(explore_path: str, n: int, *, split: str = "val", val_fraction: float = 0.1,
+                  split_salt: str = "", seed: int = 0) -> dict[str, np.ndarray]:
+  """Up to `n` triplets of one split of an exploration dataset (a seeded sample, in record order):
+  {"pre", "post": real uint8 frames, "true_virtual": virtual views rendered at the post poses}."""
+  if n < 1:
+    raise ValueError(f"n must be >= 1, got {n}")
+  post, owners = read_field(explore_path, "post/image", split, val_fraction, split_salt)
+  pre, _ = read_field(explore_path, "pre/image", split, val_fraction, split_salt)
+  poses, _ = read_field(explore_path, "post/pose", split, val_fraction, split_salt)
+  pick = np.sort(np.random.default_rng(seed).permutation(len(post))[:n])
+  trees = np.asarray([str(owners[i]["tree_id"]) for i in pick])
+  virtual = np.empty((len(pick),) + post.shape[1:], np.uint8)
+  for tree in np.unique(trees):
+    sel = np.flatnonzero(trees == tree)
+    virtual[sel] = render_at_poses(str(tree), poses[pick[sel]], "virtual")
+  return {"pre": pre[pick], "post": post[pick], "true_virtual": virtual}

@@ -6,7 +6,7 @@ values, and early vs late fusion of the reactive agent.
 `late=DIR` (a reactive run trained with `fusion=late`) adds the fusion ablation. `sweep()` lists the same variants
 as overrides for `broncho sweep` (one work directory per variant) when they should run as separate jobs.
 """
-from broncho_jax.eval import experiment
+from broncho_jax.configs import closed_loop as experiment
 
 
 def variants(a: dict) -> list[dict]:

@@ -6,7 +6,7 @@ The paper flew 59 trajectories in three porcine lungs; here the three ex vivo ev
 never trained on) with the ex vivo look (tissue colour, mucus, blood, bubbles), all Boyden segments the planner
 reaches. Success is reported by generation.
 """
-from broncho_jax.eval import experiment
+from broncho_jax.configs import closed_loop as experiment
 
 
 def get_config(arg=None):

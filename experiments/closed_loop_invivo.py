@@ -6,7 +6,7 @@ A held-out porcine tree (seed 200) with the in vivo look and respiration (3.5 % 
 Reported: endpoint distance to the expert's endpoint, SSIM best pair of the final frames, time, actions, the
 distance to the nodule for the nodule targets, lateral-adjustment and forward-progression rates.
 """
-from broncho_jax.eval import experiment
+from broncho_jax.configs import closed_loop as experiment
 
 TARGETS = ["RB1", "RB2", "RB4", "RB6", "LB3", "LB6", "LB10"]
 NODULES = ["RB2", "RB6", "LB6", "LB10"]

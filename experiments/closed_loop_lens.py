@@ -5,7 +5,7 @@
 Every frame the agents see passes through a per-trial lens film (`sim.lens`, strength calibrated so the clean vs
 contaminated SSIM matches the paper's 0.589); the expert flies the clean scene as the reference.
 """
-from broncho_jax.eval import experiment
+from broncho_jax.configs import closed_loop as experiment
 
 TARGETS = ["LB5", "LB10", "RB2", "RB5", "RB10"]
 

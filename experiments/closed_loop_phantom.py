@@ -6,7 +6,7 @@
 Trials fly the held-out phantom (seed 1000), which no training set contains. Methods: the expert oracle, GNM,
 ViNT (our reactive agent alone) and ours (reactive + preop + simulated LLM + consensus + world-model critic).
 """
-from broncho_jax.eval import experiment
+from broncho_jax.configs import closed_loop as experiment
 
 
 def get_config(arg=None):

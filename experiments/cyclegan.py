@@ -28,9 +28,9 @@ import dataclasses
 import ml_collections
 
 from broncho_jax import configs
-from broncho_jax.models import cyclegan as cyclegan_model
-from data_pipeline import unpaired_input
-from data_pipeline.build import dataset_path
+from broncho_jax.configs import model_configs as cyclegan_model
+from broncho_jax.configs import inputs
+from broncho_jax.configs.datasets import dataset_path
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:
@@ -55,7 +55,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # Model: every CycleGANConfig field (lambda_cycle 10, identity 0.5 x lambda, 50-image pools).
   c.model = ml_collections.ConfigDict(dataclasses.asdict(cyclegan_model.cyclegan_config(variant)))
 
-  c.input = unpaired_input.default_config()
+  c.input = inputs.unpaired_input_config()
   c.input.real = [{"path": explore, "field": "pre/image", "unique": False, "render": ""}]
   if a["virtual"] == "demos":
     c.input.virtual = [{"path": demos, "field": "observation/goal", "unique": True, "render": ""},

@@ -14,7 +14,7 @@ import os
 import ml_collections
 
 from broncho_jax import configs
-from broncho_jax.models import gnm as gnm_model
+from broncho_jax.configs import model_configs as gnm_model
 
 _REACTIVE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "reactive.py")
 

@@ -14,9 +14,9 @@ from __future__ import annotations
 import ml_collections
 
 from broncho_jax import configs
-from broncho_jax.models import reactive as reactive_model
-from data_pipeline import pipeline
-from data_pipeline.build import dataset_path
+from broncho_jax.configs import model_configs as reactive_model
+from broncho_jax.configs import inputs
+from broncho_jax.configs.datasets import dataset_path
 
 
 # Training corpora: `phantom` is the paper's (manual demonstrations in the one phantom); `phantoms` is ours,
@@ -47,7 +47,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.model = ml_collections.ConfigDict(reactive_model.reactive_config(variant, **overrides).to_dict())
 
   # Input: the phantom manual demonstrations; ablations change the mixture (see ablation_data_scaling.py).
-  c.input = pipeline.default_config()
+  c.input = inputs.policy_input_config()
   c.input.history = c.model.context_size
   name = "phantom_manual" if a["corpus"] == "phantom" else a["corpus"]
   c.input.mixture = [{"name": name, "path": dataset_path(CORPORA[a["corpus"]], scale, data_dir), "weight": 1.0}]

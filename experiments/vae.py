@@ -12,9 +12,9 @@ from __future__ import annotations
 import ml_collections
 
 from broncho_jax import configs
-from broncho_jax.models import vae as vae_model
-from data_pipeline import pipeline
-from data_pipeline.build import dataset_path
+from broncho_jax.configs import model_configs as vae_model
+from broncho_jax.configs import inputs
+from broncho_jax.configs.datasets import dataset_path
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:
@@ -37,7 +37,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
 
   # Input: single frames (history 0) of the phantom demonstrations, with the policy pipeline's augmentation
   # (photometric jitter, small affine, mirror): the VAE must represent whatever the world model will see.
-  c.input = pipeline.default_config()
+  c.input = inputs.policy_input_config()
   c.input.kind = "policy"
   c.input.history = 0
   c.input.mixture = [{"name": "phantom_manual", "path": dataset_path("demos_phantom", scale, data_dir),

@@ -15,8 +15,8 @@ from __future__ import annotations
 import ml_collections
 
 from broncho_jax import configs
-from broncho_jax.models import dit as dit_model
-from data_pipeline.build import dataset_path
+from broncho_jax.configs import model_configs as dit_model
+from broncho_jax.configs.datasets import dataset_path
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from broncho_jax import diffusion
+from broncho_jax.models import diffusion
 
 T_SMALL = 40
 SHAPE = (2, 3, 4, 5, 2)   # (B, F, h, w, c)

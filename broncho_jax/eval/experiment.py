@@ -10,7 +10,6 @@ method), the paper-style plots, and `summary.json`.
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -20,9 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from broncho_jax import configs
 from broncho_jax.eval import closed_loop, hierarchy, metrics, plots, policies, stats
 from broncho_jax.sim import airway_gen, env as env_lib, lens
+from broncho_jax.train import restore
 
 
 def _targets(world, tree) -> list[str]:
@@ -79,24 +78,19 @@ def _nodules(world, tree, results) -> dict[str, np.ndarray]:
   return out
 
 
-def _history(workdir: str) -> int:
-  with open(os.path.join(workdir, "config.json")) as f:
-    return int(json.load(f)["model"].get("context_size", 1))
-
-
 def make_method(spec, critic=None):
   """(policy, history) of one method spec: kind expert | reactive | gnm | ours (+ ablation options)."""
   kind = spec.kind
   if kind == "expert":
     return policies.oracle_policy(), 1
   if kind in ("reactive", "gnm"):
-    return policies.trained_policy(spec.workdir), _history(spec.workdir)
+    return policies.trained_policy(spec.workdir), restore.history_frames(spec.workdir)
   if kind == "ours":
     opts = dict(spec.get("options", {}))
     use_critic = opts.pop("critic", True)
     ctl = hierarchy.HierarchicalController(policies.trained_logits(spec.workdir),
                                            critic=critic if use_critic else None, **opts)
-    return ctl, _history(spec.workdir)
+    return ctl, restore.history_frames(spec.workdir)
   raise ValueError(f"unknown method kind {kind!r}; use expert, reactive, gnm or ours")
 
 
@@ -105,8 +99,8 @@ def load_critic(config):
   c = config.get("critic", None)
   if not c or not c.get("dit_workdir"):
     return None
-  from broncho_jax.agents import critic as critic_lib
-  return critic_lib.load_critic(c.vae_workdir, c.dit_workdir, **dict(c.get("options", {})))
+  from broncho_jax.export import critic as critic_export
+  return critic_export.load_critic(c.vae_workdir, c.dit_workdir, **dict(c.get("options", {})))
 
 
 def run_experiment(config, workdir: str) -> dict[str, Any]:
@@ -122,7 +116,7 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
     targets = _targets(world, tree)
     for seed in config.seeds:
       for spec in config.methods:
-        if spec.kind != "expert" and not os.path.exists(os.path.join(spec.get("workdir", ""), "config.json")):
+        if spec.kind != "expert" and not restore.is_run_dir(spec.get("workdir", "")):
           skipped.append(f"{spec.name}: no trained run at {spec.get('workdir')!r}")
           continue
         policy, history = make_method(spec, critic)
@@ -157,46 +151,3 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
   summary["decision_sources"], summary["strategic_calls"] = sources, calls
   stats.write_json(os.path.join(workdir, "summary.json"), summary)
   return summary
-
-
-# ------------------------------------------------------------------------------------------ configs
-DEFAULT_RUNS = {"reactive": "runs/reactive_small", "gnm": "runs/gnm_small", "vae": "runs/vae_small",
-                "dit": "runs/world_model_small"}
-
-
-def parse_arg(arg: str | None) -> dict[str, str]:
-  """`variant[,reactive=DIR][,gnm=DIR][,vae=DIR][,dit=DIR][,max_steps=N][,late=DIR]` of an experiment config
-  (`late`: a late-fusion reactive run, for the fusion ablation)."""
-  out = configs.parse_config_arg(arg, {**DEFAULT_RUNS, "max_steps": "", "late": ""})
-  if out["variant"] not in ("small", "paper", "tiny"):
-    raise ValueError(f"unknown variant {out['variant']!r}; use small, paper or tiny")
-  return out
-
-
-def method(name: str, kind: str, workdir: str = "", **options) -> dict:
-  return {"name": name, "kind": kind, "workdir": workdir, "options": options}
-
-
-def baseline_methods(a: dict) -> list[dict]:
-  """The paper's comparison: expert, GNM, ViNT (the reactive agent alone) and ours (the full hierarchy)."""
-  return [method("expert", "expert"), method("gnm", "gnm", a["gnm"]), method("vint", "reactive", a["reactive"]),
-          method("ours", "ours", a["reactive"])]
-
-
-def closed_loop_config(name: str, a: dict, world: dict, methods: list[dict], *, seeds=(0,),
-                       max_steps: int = 600, reference: str = "ours"):
-  import ml_collections
-  c = ml_collections.ConfigDict()
-  c.name = name
-  c.world = ml_collections.ConfigDict({"species": "human", "tree_seeds": [airway_gen.HELDOUT_PHANTOM_SEED],
-                                       "targets": [], "domain": "phantom", "respiration_amplitude": 0.0,
-                                       "lens_contamination": False, "nodules": [], "nodule_offset_mm": 5.0,
-                                       **world})
-  c.methods = [ml_collections.ConfigDict(m) for m in methods]
-  c.seeds = list(seeds)
-  c.max_steps = int(a["max_steps"] or (120 if a["variant"] == "tiny" else max_steps))
-  c.dwell_s = 3.0
-  c.start_offset_mm = 0.0
-  c.reference = reference
-  c.critic = ml_collections.ConfigDict({"vae_workdir": a["vae"], "dit_workdir": a["dit"], "options": {}})
-  return c

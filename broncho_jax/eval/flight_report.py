@@ -1,6 +1,6 @@
 """Closed-loop flights of a trained policy with the expert's view of every step it took.
 
-  python -m broncho_jax.eval.flight_report --run runs/r1 [--max-steps 400] [--json out.json] [--quantize int8]
+  broncho flight-report --run runs/r1 [--max-steps 400] [--json out.json] [--quantize int8]
 
 Flies the run's greedy policy to the 17 segmental targets of the held-out phantom (seed 1000, the harness
 `broncho eval` uses: `closed_loop.run_trials`) and, beside each action, asks the oracle what it would accept
@@ -11,7 +11,6 @@ accuracy cannot show these: an agent can score 0.8 on single pairs and still nev
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 
@@ -19,7 +18,6 @@ import numpy as np
 
 from broncho_jax.actions import Action, NUM_ACTIONS
 from broncho_jax.eval import closed_loop, policies
-from broncho_jax.models.policy_step import QUANTIZATIONS
 from broncho_jax.sim import airway_gen
 
 
@@ -85,34 +83,18 @@ def fly(run: str, targets: list[str] | None = None, max_steps: int = 400, seed: 
   return {"run": run, "quantize": quantize, **report}
 
 
-def build_parser() -> argparse.ArgumentParser:
-  ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  ap.add_argument("--run", required=True, help="a reactive or GNM run directory (config.json + checkpoints)")
-  ap.add_argument("--max-steps", type=int, default=400)
-  ap.add_argument("--targets", default="", help="comma-separated (default: the 17 segmental targets)")
-  ap.add_argument("--json", default="", help="also write the whole report here")
-  ap.add_argument("--quantize", default=None, choices=tuple(QUANTIZATIONS),
-                  help="fly the exported step's weights in this format (default: the training model as trained)")
-  return ap
-
-
-def main(argv=None) -> int:
-  args = build_parser().parse_args(argv)
+def run_from_args(args) -> dict:
+  """`broncho flight-report`: the summary (returned, one JSON line on stdout), per-target lines on stderr."""
   report = fly(args.run, [t for t in args.targets.split(",") if t] or None, args.max_steps,
                quantize=args.quantize)
   s = report["summary"]
-  print(json.dumps({k: s[k] for k in ("trials", "success", "wrong_branch", "mean_generation", "sd_generation",
-                                      "reached_generation_2", "mean_actions")}))
-  print(json.dumps(report["steps"]))
   for t in report["trials"]:
     print(f"{t['target']:7s} gen {t['max_generation']}/{t['terminal_generation']} "
           f"{'success' if t['success'] else 'wrong branch' if t['wrong_branch'] else 'stopped'} "
-          f"actions {t['actions']} subgoal {t['last_subgoal']} in-set {t.get('in_expert_set', 0):.2f}")
+          f"actions {t['actions']} subgoal {t['last_subgoal']} in-set {t.get('in_expert_set', 0):.2f}",
+          file=sys.stderr)
   if args.json:
     with open(args.json, "w") as f:
       json.dump(report, f, indent=1)
-  return 0
-
-
-if __name__ == "__main__":
-  sys.exit(main())
+  return {**{k: s[k] for k in ("trials", "success", "wrong_branch", "mean_generation", "sd_generation",
+                               "reached_generation_2", "mean_actions")}, "steps": report["steps"]}

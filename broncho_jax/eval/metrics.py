@@ -172,7 +172,7 @@ def _as_unit_float(frames: np.ndarray) -> np.ndarray:
 def ssim_best_pair(frames: np.ndarray, expert_frames: np.ndarray, window: int = SSIM_WINDOW
                    ) -> tuple[float, int, int]:
   """(SSIM, i, j) of the best pair within the last `window` frames of each run; i, j index the full runs."""
-  from broncho_jax.sim.ssim import best_pair  # jax only where SSIM is asked for
+  from broncho_jax.metrics.ssim import best_pair  # jax only where SSIM is asked for
   a, b = np.asarray(frames), np.asarray(expert_frames)
   if a.ndim != 4 or b.ndim != 4 or a.shape[1:] != b.shape[1:] or not len(a) or not len(b):
     raise ValueError(f"frames must be two non-empty (T, H, W, C) stacks of one image size, got {a.shape} "

@@ -1,10 +1,9 @@
 """Statistics for the closed-loop comparisons: paired two-sided t-tests by target, mean +- SD, tables.
 
 The paper pairs trajectories by anatomical target (every method flew the same planned routes) and reports
-two-sided paired Student's t-tests, P < 0.05 significant, values as mean +- SD. scipy is a dev dependency
-only, so the t distribution is computed here: the two-sided p of a t statistic with df degrees of freedom is
-the regularized incomplete beta I_x(df/2, 1/2) at x = df / (df + t^2), evaluated by its continued fraction
-(modified Lentz). The tests check this against scipy.stats.ttest_rel.
+two-sided paired Student's t-tests, P < 0.05 significant, values as mean +- SD. The test is the field's
+reference, scipy.stats.ttest_rel; this module adds the checks a comparison table needs (equal lengths, at least
+two pairs, finite values) and the pairing by target.
 """
 from __future__ import annotations
 
@@ -12,74 +11,13 @@ import dataclasses
 import json
 import math
 import os
+import warnings
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+import scipy.stats
 
 from broncho_jax.eval import metrics as metrics_lib
-
-_CF_MAX_TERMS = 500
-_CF_EPS = 1e-15
-_TINY = 1e-300
-
-
-def _beta_continued_fraction(a: float, b: float, x: float) -> float:
-  """The continued fraction of I_x(a, b) (Numerical Recipes' betacf), by the modified Lentz method."""
-  qab, qap, qam = a + b, a + 1.0, a - 1.0
-  c, d = 1.0, 1.0 - qab * x / qap
-  d = 1.0 / (d if abs(d) > _TINY else _TINY)
-  h = d
-  for m in range(1, _CF_MAX_TERMS + 1):
-    m2 = 2 * m
-    for num in (m * (b - m) * x / ((qam + m2) * (a + m2)), -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))):
-      d = 1.0 + num * d
-      d = 1.0 / (d if abs(d) > _TINY else _TINY)
-      c = 1.0 + num / c
-      c = c if abs(c) > _TINY else _TINY
-      h *= d * c
-    if abs(d * c - 1.0) < _CF_EPS:
-      return h
-  raise ArithmeticError(f"incomplete beta continued fraction did not converge (a={a}, b={b}, x={x})")
-
-
-def betainc(a: float, b: float, x: float) -> float:
-  """Regularized incomplete beta I_x(a, b) for a, b > 0, 0 <= x <= 1."""
-  if a <= 0 or b <= 0:
-    raise ValueError(f"betainc needs a, b > 0, got a={a}, b={b}")
-  if not 0.0 <= x <= 1.0:
-    raise ValueError(f"betainc needs 0 <= x <= 1, got {x}")
-  return _betainc(a, b, x, 1.0 - x)
-
-
-def _betainc(a: float, b: float, x: float, y: float) -> float:
-  """I_x(a, b) given x and y = 1 - x separately, so a caller can pass an accurate y when x is near 1."""
-  if x <= 0.0 or y <= 0.0:
-    return 0.0 if x <= 0.0 else 1.0
-  log_front = math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log(y)
-  front = math.exp(log_front)
-  # The fraction converges fast for x < (a+1)/(a+b+2); past it, use the symmetry I_x(a,b) = 1 - I_{1-x}(b,a).
-  if x < (a + 1.0) / (a + b + 2.0):
-    return front * _beta_continued_fraction(a, b, x) / a
-  return 1.0 - front * _beta_continued_fraction(b, a, y) / b
-
-
-def t_sf_two_sided(t: float, df: float) -> float:
-  """P(|T| >= |t|) for Student's t with df degrees of freedom."""
-  if df <= 0:
-    raise ValueError(f"degrees of freedom must be > 0, got {df}")
-  if math.isnan(t):
-    return math.nan
-  if math.isinf(t):
-    return 0.0
-  # x = df/(df+t^2) rounds to 1 for tiny t; 1 - x = t^2/(df+t^2) is passed exactly instead.
-  return _betainc(df / 2.0, 0.5, df / (df + t * t), t * t / (df + t * t))
-
-
-def t_cdf(t: float, df: float) -> float:
-  """P(T <= t) for Student's t with df degrees of freedom."""
-  half = 0.5 * t_sf_two_sided(t, df)
-  return 1.0 - half if t > 0 else half
-
 
 @dataclasses.dataclass
 class PairedTTest:
@@ -99,15 +37,13 @@ def paired_t_test(a: Sequence[float], b: Sequence[float]) -> PairedTTest:
     raise ValueError(f"a paired t-test needs at least 2 pairs, got {a.size}")
   if not (np.isfinite(a).all() and np.isfinite(b).all()):
     raise ValueError("paired samples contain NaN or infinite values")
-  d = a - b
-  n = int(d.size)
-  mean, sd = float(d.mean()), float(d.std(ddof=1))
-  if sd == 0.0:
-    # No spread in the differences: identical samples say nothing (NaN, as scipy); a constant shift is certain.
-    t = math.nan if mean == 0.0 else math.copysign(math.inf, mean)
-  else:
-    t = mean / (sd / math.sqrt(n))
-  return PairedTTest(t=t, p=t_sf_two_sided(t, n - 1), df=n - 1, n=n, mean_diff=mean)
+  n = int(a.size)
+  with warnings.catch_warnings():
+    # Zero spread of the differences: scipy returns t = +-inf (a constant shift) or NaN (identical samples)
+    # and warns about precision loss; the table shows those values as they are.
+    warnings.simplefilter("ignore", RuntimeWarning)
+    res = scipy.stats.ttest_rel(a, b)
+  return PairedTTest(t=float(res.statistic), p=float(res.pvalue), df=n - 1, n=n, mean_diff=float((a - b).mean()))
 
 
 # ----------------------------------------------------------------------------------------------------------

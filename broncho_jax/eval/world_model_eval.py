@@ -20,14 +20,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from broncho_jax import diffusion
+from broncho_jax.models import diffusion
 from broncho_jax.models import dit as dit_lib, vae as vae_lib
-from broncho_jax.sim.ssim import ssim_batch
+from broncho_jax.metrics.ssim import ssim_batch
 
 
 def _load_dit(dit_workdir: str):
-  from broncho_jax.eval import policies
-  config, task, model = policies.load_run(dit_workdir)
+  from broncho_jax.train import restore
+  config, task, model = restore.load_run(dit_workdir)
   if config.task != "dit":
     raise ValueError(f"{dit_workdir} is a {config.task!r} run, not a dit run")
   return config, task.schedule, nnx.split(model, nnx.Param, ...)

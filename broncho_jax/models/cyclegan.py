@@ -17,56 +17,16 @@ Convolutions are our own small modules rather than nnx.Conv: their weights are d
 """
 from __future__ import annotations
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
 from broncho_jax.models import layers
+from broncho_jax.configs.model_configs import CycleGANConfig, cyclegan_config  # noqa: F401  (re-exported: configs live apart from flax)
 
 _INIT_STD = 0.02  # Zhu et al.'s init_type="normal", init_gain=0.02 for every conv weight
 _DN = ("NHWC", "HWIO", "NHWC")
-
-
-@dataclasses.dataclass(frozen=True)
-class CycleGANConfig:
-  ngf: int = 64                 # generator filters after the first conv
-  ndf: int = 64                 # discriminator filters of its first conv
-  n_blocks: int = 9             # residual blocks: 9 for 256x256-style inputs, 6 for 128 and below
-  n_down: int = 2               # stride-2 downsamplings (and as many upsamplings) in the generator
-  d_layers: int = 3             # stride-2 conv layers of the PatchGAN: 3 gives the 70x70 receptive field
-  pool_size: int = 50           # generated images each discriminator draws its fakes from
-  lambda_cycle: float = 10.0    # weight of each cycle-consistency L1 term
-  lambda_identity: float = 0.5  # identity L1 weight, as a fraction of lambda_cycle
-  # Generator upsampling: "transpose" (Zhu et al.'s ConvTranspose2d) or "resize" (nearest x2, then a reflection-
-  # padded 3x3 conv; Odena et al. 2016): a stride-2 transposed 3x3 kernel overlaps unevenly, which shows as a
-  # checkerboard in the translated frames of a briefly trained generator.
-  upsample: str = "transpose"
-  height: int = 64
-  width: int = 85
-
-  @classmethod
-  def from_dict(cls, d: dict) -> "CycleGANConfig":
-    known = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-      raise ValueError(f"unknown CycleGAN config keys {unknown}; known: {sorted(known)}")
-    cfg = cls(**d)
-    if cfg.upsample not in ("transpose", "resize"):
-      raise ValueError(f"upsample must be 'transpose' or 'resize', got {cfg.upsample!r}")
-    return cfg
-
-
-def cyclegan_config(variant: str) -> CycleGANConfig:
-  """`paper`: Zhu et al.'s 256-px recipe (9 blocks, 64 filters); `small`: CPU-sized; `tiny`: tests."""
-  if variant == "paper":
-    return CycleGANConfig(ngf=64, ndf=64, n_blocks=9)
-  if variant == "small":
-    return CycleGANConfig(ngf=16, ndf=16, n_blocks=6, upsample="resize")
-  if variant == "tiny":
-    return CycleGANConfig(ngf=4, ndf=4, n_blocks=1, pool_size=4)
-  raise ValueError(f"unknown CycleGAN variant {variant!r}; use paper, small or tiny")
 
 
 # ------------------------------------------------------------------------------------------ layers

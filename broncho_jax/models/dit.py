@@ -21,7 +21,6 @@ every frame (the loss and the samplers use the future frames only).
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 
@@ -31,60 +30,11 @@ import numpy as np
 from flax import nnx
 
 from broncho_jax.actions import NUM_ACTIONS
-from broncho_jax import configs
 from broncho_jax.models import layers
+from broncho_jax.configs.model_configs import DiTConfig, dit_config  # noqa: F401  (re-exported: configs live apart from flax)
 
 NO_ACTION = NUM_ACTIONS   # the action id of context frames (and of dropped actions in training)
 TIMESTEP_DIM = 256
-
-
-@dataclasses.dataclass(frozen=True)
-class DiTConfig:
-  latent_shape: tuple[int, int, int] = (16, 22, 4)   # (h, w, c) of one frame's latent
-  patch: int = 2
-  dim: int = 384
-  depth: int = 12            # spatial + temporal blocks together (alternating, spatial first)
-  heads: int = 6
-  mlp_ratio: float = 4.0
-  max_frames: int = 16       # length of the temporal positional table
-  temporal_causal: bool = True
-  # DiT draws its class table from N(0, 0.02^2); the timestep MLP's output is O(1), so such actions start as a
-  # few percent of the conditioning and, behind zero-initialised adaLN, take long to matter. Short runs use ~1.
-  action_embed_std: float = 0.02
-
-  @property
-  def grid(self) -> tuple[int, int]:
-    return self.latent_shape[0] // self.patch, self.latent_shape[1] // self.patch
-
-  def validate(self) -> "DiTConfig":
-    h, w, _ = self.latent_shape
-    if h % self.patch or w % self.patch:
-      raise ValueError(f"latent {h}x{w} is not divisible into {self.patch}x{self.patch} patches")
-    if self.dim % self.heads or (self.dim // self.heads) % 2:
-      raise ValueError(f"dim {self.dim} must split into {self.heads} heads of even width")
-    if self.dim % 4:
-      raise ValueError(f"dim {self.dim} must be divisible by 4 for the 2-D sincos embedding")
-    if self.depth < 1:
-      raise ValueError(f"depth must be >= 1, got {self.depth}")
-    return self
-
-  @classmethod
-  def from_dict(cls, d) -> "DiTConfig":
-    return cls(**configs.dataclass_kwargs(cls, d, ("latent_shape",))).validate()
-
-  def to_dict(self) -> dict:
-    return dataclasses.asdict(self)
-
-
-def dit_config(variant: str, latent_shape=(16, 22, 4), max_frames: int = 16) -> DiTConfig:
-  """paper: DiT-B width/depth on the paper VAE's 8x11x4 latent (patch 1: 88 tokens a frame); small/tiny: patch 2
-  on a 16x22x4 latent (88 tokens a frame too)."""
-  sizes = {"paper": (768, 12, 12, 1), "small": (128, 4, 4, 2), "tiny": (32, 2, 2, 2)}   # (dim, depth, heads, patch)
-  if variant not in sizes:
-    raise ValueError(f"unknown DiT variant {variant!r}; use paper, small or tiny")
-  dim, depth, heads, patch = sizes[variant]
-  return DiTConfig(latent_shape=tuple(latent_shape), patch=patch, dim=dim, depth=depth, heads=heads,
-                   max_frames=max_frames)
 
 
 # ---------------------------------------------------------------------------------------- constant embeddings

@@ -22,7 +22,6 @@ exactly, for imported checkpoints. Both pads agree whenever every stage's input 
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from typing import Sequence
@@ -33,6 +32,7 @@ import numpy as np
 from flax import nnx
 
 from broncho_jax.models.layers import BatchNorm, Dense, init_normal, matmul
+from broncho_jax.configs.model_configs import EfficientNetConfig  # noqa: F401  (re-exported: configs live apart from flax)
 
 # The B0 stage table: (repeats, kernel, stride, expand ratio, in channels, out channels); SE ratio 0.25 everywhere.
 B0_STAGES = (
@@ -47,18 +47,6 @@ B0_STAGES = (
 SE_RATIO = 0.25
 STEM_CHANNELS = 32
 HEAD_CHANNELS = 1280
-
-
-@dataclasses.dataclass(frozen=True)
-class EfficientNetConfig:
-  width: float = 1.0                # channel multiplier (B0 = 1.0)
-  depth: float = 1.0                # repeat multiplier (B0 = 1.0)
-  in_channels: int = 3              # 6 for ViNT's early-fusion goal encoder (frame + goal stacked)
-  drop_connect_rate: float = 0.2    # the last block's rate; block i uses rate * i / num_blocks (as the library)
-  bn_momentum: float = 0.99
-  bn_eps: float = 1e-3
-  padding_size: tuple[int, int] | None = None   # None: dynamic SAME; (224, 224): efficientnet_pytorch's static pads
-  depthwise: str = "shift"          # "shift" (fast on CPU) or "grouped" (lax feature_group_count, the reference)
 
 
 def round_filters(filters: int, width: float, divisor: int = 8) -> int:

@@ -13,53 +13,16 @@ names all three so that trainers and the evaluation harness pick a model by name
 """
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, Mapping
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from broncho_jax.actions import NUM_ACTIONS
 from broncho_jax.models.layers import Dense
-from broncho_jax.models.mobilenet import MobileNetConfig, MobileNetV2
+from broncho_jax.models.mobilenet import MobileNetV2
 from broncho_jax.models.reactive import ReactiveAgent, prepare_images, reactive_config
-
-
-@dataclasses.dataclass(frozen=True)
-class GNMConfig:
-  context_size: int = 1
-  obs_encoding: int = 1024
-  goal_encoding: int = 1024
-  goal_hidden: int = 1024       # GNM compresses the goal branch through one more layer of this width
-  hidden: tuple[int, ...] = (256, 32)
-  num_actions: int = NUM_ACTIONS
-  width: float = 1.0            # MobileNetV2 width multiplier
-  normalize: bool = True
-  depthwise: str = "shift"
-
-  @classmethod
-  def from_dict(cls, d: Mapping[str, Any]) -> "GNMConfig":
-    d = dict(d.to_dict() if hasattr(d, "to_dict") else d)
-    if "hidden" in d:
-      d["hidden"] = tuple(d["hidden"])
-    return cls(**d)
-
-  def encoder(self, frames: int) -> MobileNetConfig:
-    return MobileNetConfig(in_channels=3 * frames, width=self.width, depthwise=self.depthwise)
-
-
-GNM_VARIANTS: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "small": dict(width=0.5, obs_encoding=256, goal_encoding=256, goal_hidden=256, hidden=(128, 32)),
-    "tiny": dict(width=0.25, obs_encoding=32, goal_encoding=32, goal_hidden=32, hidden=(32, 16)),
-}
-
-
-def gnm_config(variant: str = "paper", **overrides: Any) -> GNMConfig:
-  if variant not in GNM_VARIANTS:
-    raise ValueError(f"unknown GNM variant {variant!r}; known: {sorted(GNM_VARIANTS)}")
-  return GNMConfig(**{**GNM_VARIANTS[variant], **overrides})
+from broncho_jax.configs.model_configs import GNM_VARIANTS, GNMConfig, gnm_config  # noqa: F401  (re-exported: configs live apart from flax)
 
 
 class GNM(nnx.Module):

@@ -8,13 +8,13 @@ so imported GNM weights see the same pixels.
 """
 from __future__ import annotations
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
 from broncho_jax.models.efficientnet import ConvBN
+from broncho_jax.configs.model_configs import MobileNetConfig  # noqa: F401  (re-exported: configs live apart from flax)
 
 # (expand ratio t, channels c, repeats n, first stride s), torchvision's inverted_residual_setting.
 V2_SETTING = (
@@ -26,15 +26,6 @@ V2_SETTING = (
     (6, 160, 3, 2),
     (6, 320, 1, 1),
 )
-
-
-@dataclasses.dataclass(frozen=True)
-class MobileNetConfig:
-  in_channels: int = 3        # 3 * stacked frames (GNM: 3*(P+1) for observations, 3*(P+2) with the goal)
-  width: float = 1.0
-  bn_momentum: float = 0.9
-  bn_eps: float = 1e-5
-  depthwise: str = "shift"
 
 
 def make_divisible(v: float, divisor: int = 8) -> int:

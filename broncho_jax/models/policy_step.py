@@ -32,6 +32,7 @@ from flax import nnx, struct
 from broncho_jax.models.efficientnet import ConvBN, fold_batchnorm
 from broncho_jax.models.layers import Dense, quantize_int8
 from broncho_jax.models.reactive import ReactiveAgent
+from broncho_jax.constants import FRAME_HW
 
 MAX_TOP_K = 5
 # The pointwise convs that go int8 in the bench's int8 step: in B0 those with >= 16384 weights are stage 4 on
@@ -226,7 +227,7 @@ class HistoryState(NamedTuple):
   started: jax.Array    # (B,) bool
 
 
-def init_history_state(params: StreamParams, batch_size: int = 1, hw: tuple[int, int] = (64, 85)) -> HistoryState:
+def init_history_state(params: StreamParams, batch_size: int = 1, hw: tuple[int, int] = FRAME_HW) -> HistoryState:
   p = params.model.cfg.context_size
   return HistoryState(jnp.zeros((batch_size, p) + tuple(hw) + (3,), jnp.float32), jnp.zeros((batch_size,), bool))
 

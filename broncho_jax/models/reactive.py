@@ -15,77 +15,19 @@ episode the history is padded by repeating the first frame (the streaming step d
 """
 from __future__ import annotations
 
-import dataclasses
 import math
-from typing import Any, Mapping
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from broncho_jax.actions import NUM_ACTIONS
-from broncho_jax.models.efficientnet import EfficientNet, EfficientNetConfig
+from broncho_jax.models.efficientnet import EfficientNet
 from broncho_jax.models.layers import Dense, LayerNorm
+from broncho_jax.configs.model_configs import VARIANTS, ReactiveConfig, reactive_config  # noqa: F401  (re-exported: configs live apart from flax)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-@dataclasses.dataclass(frozen=True)
-class ReactiveConfig:
-  context_size: int = 1           # P: history frames before the current one (the paper: P=1 -> 2 frames)
-  fusion: str = "early"           # "early": goal encoder sees [current frame, goal] (ViNT); "late": goal alone
-  mask: str = "full"              # "full" (ViNT's code) or "causal" (the paper's "decoder-only")
-  d_model: int = 512
-  num_layers: int = 4
-  num_heads: int = 4
-  ff_dim: int = 2048
-  mlp_dims: tuple[int, ...] = (256, 128, 64, 32)
-  num_actions: int = NUM_ACTIONS
-  dropout: float = 0.1            # transformer (attention weights, residual branches, feed-forward)
-  encoder_dropout: float = 0.2    # on the pooled B0 features, before the projection (ViNT keeps B0's top dropout)
-  width: float = 1.0              # backbone width/depth multipliers (B0 = 1, 1)
-  depth: float = 1.0
-  drop_connect_rate: float = 0.2
-  normalize: bool = True          # ImageNet mean/std inside the model
-  padding_size: tuple[int, int] | None = None   # (224, 224) reproduces ViNT's static pads (imported checkpoints)
-  depthwise: str = "shift"
-
-  @classmethod
-  def from_dict(cls, d: Mapping[str, Any]) -> "ReactiveConfig":
-    """Builds from a plain dict or ConfigDict (lists become tuples; unknown keys are an error)."""
-    d = dict(d.to_dict() if hasattr(d, "to_dict") else d)
-    for key in ("mlp_dims", "padding_size"):
-      if d.get(key) is not None:
-        d[key] = tuple(d[key])
-    return cls(**d)
-
-  def to_dict(self) -> dict[str, Any]:
-    return dataclasses.asdict(self)
-
-  def backbone(self, in_channels: int) -> EfficientNetConfig:
-    return EfficientNetConfig(width=self.width, depth=self.depth, in_channels=in_channels,
-                              drop_connect_rate=self.drop_connect_rate, padding_size=self.padding_size,
-                              depthwise=self.depthwise)
-
-  @property
-  def seq_len(self) -> int:
-    return self.context_size + 2
-
-
-# `paper`: the ViNT-sized network of the paper (P=1); `small`: CPU demos; `tiny`: tests (compiles in seconds).
-VARIANTS: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "small": dict(width=0.5, depth=0.5, d_model=192, num_layers=2, num_heads=4, ff_dim=768),
-    "tiny": dict(width=0.25, depth=0.25, d_model=32, num_layers=1, num_heads=2, ff_dim=64, mlp_dims=(32, 16)),
-}
-
-
-def reactive_config(variant: str = "paper", **overrides: Any) -> ReactiveConfig:
-  if variant not in VARIANTS:
-    raise ValueError(f"unknown reactive variant {variant!r}; known: {sorted(VARIANTS)}")
-  return ReactiveConfig(**{**VARIANTS[variant], **overrides})
 
 
 def prepare_images(images: jax.Array, normalize: bool) -> jax.Array:

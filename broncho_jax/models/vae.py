@@ -18,63 +18,14 @@ Layers are initialised on the host with numpy (see `layers.py`: per-shape XLA in
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from broncho_jax import configs
 from broncho_jax.models import layers
-from broncho_jax.sim.camera import MODEL_HEIGHT, MODEL_WIDTH
-
-
-@dataclasses.dataclass(frozen=True)
-class VAEConfig:
-  channels: tuple[int, ...] = (16, 32, 64)   # per resolution level; len - 1 stride-2 downsamplings
-  blocks_per_level: int = 1
-  latent_channels: int = 4
-  groups: int = 8                             # GroupNorm groups (each level's channels must divide)
-  image_height: int = MODEL_HEIGHT
-  image_width: int = MODEL_WIDTH
-  stats_momentum: float = 0.99                # running latent mean/std (BatchNorm convention)
-
-  @property
-  def downsample(self) -> int:
-    return 2 ** (len(self.channels) - 1)
-
-  @property
-  def padded_width(self) -> int:
-    return -(-self.image_width // self.downsample) * self.downsample
-
-  @property
-  def latent_shape(self) -> tuple[int, int, int]:
-    return (self.image_height // self.downsample, self.padded_width // self.downsample, self.latent_channels)
-
-  def validate(self) -> "VAEConfig":
-    if not self.channels or any(c % self.groups for c in self.channels):
-      raise ValueError(f"every VAE level's channels {self.channels} must be divisible by groups={self.groups}")
-    if self.image_height % self.downsample:
-      raise ValueError(f"image height {self.image_height} not divisible by the downsampling {self.downsample}")
-    return self
-
-  @classmethod
-  def from_dict(cls, d) -> "VAEConfig":
-    return cls(**configs.dataclass_kwargs(cls, d, ("channels",))).validate()
-
-  def to_dict(self) -> dict:
-    return dataclasses.asdict(self)
-
-
-def vae_config(variant: str) -> VAEConfig:
-  if variant == "paper":   # 8x down, 4 channels: SDXL's layout, an accelerator-scale width
-    return VAEConfig(channels=(64, 128, 256, 256), blocks_per_level=2)
-  if variant == "small":
-    return VAEConfig(channels=(16, 32, 64), blocks_per_level=1)
-  if variant == "tiny":
-    return VAEConfig(channels=(8, 8, 8), blocks_per_level=0, groups=4)
-  raise ValueError(f"unknown VAE variant {variant!r}; use paper, small or tiny")
+from broncho_jax.configs.model_configs import VAEConfig, vae_config  # noqa: F401  (re-exported: configs live apart from flax)
 
 
 class Conv(nnx.Module):

@@ -18,8 +18,9 @@ from typing import Protocol
 
 import cv2
 import numpy as np
+from broncho_jax.constants import FRAME_HW
 
-MODEL_HW = (64, 85)
+MODEL_HW = FRAME_HW
 
 
 class Camera(Protocol):

@@ -20,13 +20,14 @@ import hashlib
 import time
 
 import numpy as np
+from broncho_jax.constants import FRAME_SHAPE
 
 REASONS = ("missing", "wrong_dtype", "nan", "wrong_shape", "blank", "saturated", "stale")
 
 
 @dataclasses.dataclass(frozen=True)
 class FrameCheckConfig:
-  image_shape: tuple[int, int, int] = (64, 85, 3)
+  image_shape: tuple[int, int, int] = FRAME_SHAPE
   blank_max: float = 12.0           # brightest pixel below this: no light reaches the sensor
   blank_std: float = 1.5            # grey-level standard deviation below this: a flat field, no anatomy
   saturated_level: int = 250

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from broncho_jax import actions as A
-from data_pipeline import recorded
+from broncho_jax.formats import recorded
 
 RUNTIME_LOG = "runtime.jsonl"
 

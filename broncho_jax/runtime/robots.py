@@ -71,15 +71,8 @@ class SimWorld:
       self._fresh = False
       return self.obs["image"]
     # A second look at an unchanged pose: same view, new sensor noise (a real camera's next frame).
-    import jax
-    from broncho_jax.sim import render
-    env = self.env
     self._repeat += 1
-    key = jax.random.fold_in(jax.random.fold_in(env.key, env.t), 1_000_003 + self._repeat)[None]
-    img, _ = render.render_frames(env.scene, env.state.position[None], env.state.rotation[None], env.appearance,
-                                  key, np.asarray([env.breath_scale(env.t)], np.float32), env.carina,
-                                  cfg=env.cfg.render, style="real")
-    return np.asarray(render.to_uint8(img))[0]
+    return self.env.render_current("real", repeat=self._repeat)
 
   def stepped(self, obs) -> None:
     self.obs, self._fresh = obs, True

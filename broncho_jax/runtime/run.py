@@ -25,6 +25,7 @@ from broncho_jax.runtime.frames import FrameCheckConfig, FrameChecker
 from broncho_jax.runtime.loop import ControlLoop, FakeClock, RealClock
 from broncho_jax.runtime.recorder import Recorder
 from broncho_jax.runtime.safety import EStop, SafetyLayer, SafetyLimits, SignalEStop
+from broncho_jax.constants import FRAME_HW
 
 DEFAULT_RECORD_DIR = os.path.join("runs", "recorded")
 
@@ -87,7 +88,7 @@ def make_strategic(strategic, route: dict, world=None, critic=None, llm_error_ra
 
 
 def make_hardware(robot: str, camera: str, target: str, *, port: str | None = None, baudrate: int = 115200,
-                  device: int | str = 0, video: str | None = None, seed: int = 0, hw=(64, 85)):
+                  device: int | str = 0, video: str | None = None, seed: int = 0, hw=FRAME_HW):
   """(robot, camera, world or None) for the names the CLI takes."""
   if robot not in ("sim", "serial"):
     raise ValueError(f"unknown robot {robot!r}; use sim or serial")
@@ -199,7 +200,7 @@ def teleop_session(robot: str = "sim", camera: str = "sim", target: str = "RB1",
   """`broncho run --teleop`: keyboard flight (teleop.KEYMAP), recorded as an expert demonstration."""
   from broncho_jax.runtime.teleop import TerminalKeys, run_teleop
   stream = stream or sys.stdout
-  hw = (64, 85)
+  hw = FRAME_HW
   bot, cam, world = make_hardware(robot, camera, target, port=port, baudrate=baudrate, device=device, video=video,
                                   seed=seed, hw=hw)
   if goals_dir:

@@ -1,1 +1,1 @@
-from broncho_jax.sim.ssim import ssim
+from broncho_jax.metrics.ssim import ssim

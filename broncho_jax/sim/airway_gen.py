@@ -27,6 +27,7 @@ import numpy as np
 
 from broncho_jax.actions import SCOPE_DIAMETER_MM
 from broncho_jax.sim.tree import AirwayTree, Branch
+from broncho_jax.constants import HELDOUT_PHANTOM_SEED  # noqa: F401  (re-exported)
 
 KITAOKA_N = 2.8                    # diameter exponent of Kitaoka's flow-diameter law
 MAX_BRANCH_ANGLE_DEG = 60.0        # Tawhai's angle limit: no daughter turns back towards its parent
@@ -37,7 +38,6 @@ BOYDEN_SEGMENTS = ("RB1", "RB2", "RB3", "RB4", "RB5", "RB6", "RB7", "RB8", "RB9"
 # hardest to label and to enter; LB5, LB10, RB2, RB5 and RB10 (the paper's artifact trials) must stay in.
 DEFAULT_PHANTOM_TARGETS: tuple[str, ...] = tuple(s for s in BOYDEN_SEGMENTS if s != "RB7")
 DEFAULT_PHANTOM_SEED = 0           # the phantom that training domains are built around
-HELDOUT_PHANTOM_SEED = 1000        # the "separate phantom" of the offline benchmark: never train on it
 WEIBEL_DIAMETER_MM = {0: 18.0, 1: 12.2, 2: 8.3, 3: 5.6, 4: 4.5, 5: 3.5, 6: 2.8}
 _SALT = {"human": 0, "porcine": 1}
 _TEMPLATE_TRIES = 5

@@ -210,7 +210,7 @@ def blood_tint(image: jax.Array, key: jax.Array, params: BloodParams = BloodPara
 
 @pytree
 class ArtifactConfig:
-  """Which artifacts are on (static flags: DESIGN.md's perturbation flags) and their params (traceable)."""
+  """Which artifacts are on (static flags: the perturbation flags of docs/architecture.md) and their params (traceable)."""
   lens_contamination: bool = static(False)
   mucus: bool = static(False)
   bubbles: bool = static(False)

@@ -1,4 +1,4 @@
-"""Pinhole camera of the bronchoscope (DESIGN.md) and its scaling to any render size.
+"""Pinhole camera of the bronchoscope (docs/architecture.md, "Shared facts") and its scaling to any render size.
 
 The sensor is 392x392. Model inputs are 85x64 (4:3), so a render first takes the centred crop of the
 sensor with the target aspect (as the data pipeline's 4:3 centre crop does to a real frame) and then
@@ -10,10 +10,8 @@ import dataclasses
 
 import numpy as np
 
-SENSOR_WIDTH = 392
-SENSOR_HEIGHT = 392
-FX, FY, CX, CY = 290.0, 281.4, 203.3, 210.8
-MODEL_WIDTH, MODEL_HEIGHT = 85, 64
+from broncho_jax.constants import CX, CY, FX, FY, SENSOR_HEIGHT, SENSOR_WIDTH
+from broncho_jax.constants import FRAME_HEIGHT, FRAME_WIDTH
 
 
 @dataclasses.dataclass(frozen=True)
@@ -43,7 +41,7 @@ def sensor_camera() -> Camera:
   return Camera(SENSOR_WIDTH, SENSOR_HEIGHT, FX, FY, CX, CY)
 
 
-def scaled_camera(width: int = MODEL_WIDTH, height: int = MODEL_HEIGHT, crop_to_aspect: bool = True) -> Camera:
+def scaled_camera(width: int = FRAME_WIDTH, height: int = FRAME_HEIGHT, crop_to_aspect: bool = True) -> Camera:
   """The sensor camera as seen at (width, height): centred aspect crop, then intrinsics scaled."""
   if width <= 0 or height <= 0:
     raise ValueError(f"render size must be positive, got {width}x{height}")

@@ -4,7 +4,7 @@
 `BatchedEnv` steps many scopes (one per plan) in one jitted call for data generation and evaluation.
 The batched rollouts (expert, perturbed expert, random exploration) live in `rollouts.py`.
 An observation carries the real-style frame, the current virtual subgoal, the pose, the generation of the
-branch holding the tip, the contact flag and the subgoal index: the episode schema of DESIGN.md.
+branch holding the tip, the contact flag and the subgoal index: the episode schema of docs/architecture.md.
 """
 from __future__ import annotations
 
@@ -127,9 +127,14 @@ class BronchoEnv:
     phase = 2 * np.pi * step * self.cfg.seconds_per_step / self.cfg.respiration_period_s
     return float(1.0 + self.cfg.respiration_amplitude * np.sin(phase))
 
-  def render_current(self, style: str = "real") -> np.ndarray:
+  def render_current(self, style: str = "real", repeat: int = 0) -> np.ndarray:
+    """The scope's view at its current pose, uint8 (H, W, 3). `repeat` > 0 is another look at the same pose
+    (a camera's next frame): the same view with fresh sensor noise."""
     params = self.appearance if style == "real" else self.virtual_appearance
-    key = jax.random.fold_in(self.key, self.t)[None]
+    key = jax.random.fold_in(self.key, self.t)
+    if repeat:
+      key = jax.random.fold_in(key, 1_000_003 + int(repeat))
+    key = key[None]
     img, _ = render.render_frames(self.scene, self.state.position[None], self.state.rotation[None], params, key,
                                   jnp.asarray([self.breath_scale(self.t)]), self.carina, cfg=self.cfg.render,
                                   style=style)

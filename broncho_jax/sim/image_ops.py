@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from broncho_jax.sim.ssim import reflect_onehot
+from broncho_jax.metrics.ssim import reflect_onehot
 
 
 def pytree(cls: type) -> type:
@@ -30,7 +30,7 @@ def static(default):  # -> dataclasses.Field
 
 
 def fold(key: jax.Array, name: str) -> jax.Array:
-  # DESIGN.md: every draw is a fold_in by a stable name; crc32 is stable across processes, hash() is not.
+  # docs/architecture.md: every draw is a fold_in by a stable name; crc32 is stable across processes, hash() is not.
   return jax.random.fold_in(key, zlib.crc32(name.encode()) & 0x7FFFFFFF)
 
 

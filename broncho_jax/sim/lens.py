@@ -21,7 +21,7 @@ import numpy as np
 
 from broncho_jax.sim.image_ops import bilinear, blur, draws, field_cells, grid, lowpass, prep, pytree, scale
 from broncho_jax.sim.image_ops import smooth_field, static
-from broncho_jax.sim.ssim import ssim_batch
+from broncho_jax.metrics.ssim import ssim_batch
 
 
 @pytree

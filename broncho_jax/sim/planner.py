@@ -188,7 +188,7 @@ def _subgoal_indices(scene: Scene, positions, rotations, s, acts, pos0, rot0, cf
 @jax.jit
 def _ssim_to_view(views: jax.Array, j: jax.Array) -> jax.Array:
   """SSIM of every view against view `j`: column j of `ssim_matrix(views, views)`, the same pairs."""
-  from broncho_jax.sim.ssim import ssim_matrix  # local: planning-only
+  from broncho_jax.metrics.ssim import ssim_matrix  # local: planning-only
   return ssim_matrix(views, jax.lax.dynamic_slice_in_dim(views, j, 1, axis=0))[:, 0]
 
 

@@ -1,6 +1,6 @@
 # One `broncho train` on NUM_PROCESSES pods, one JAX process per pod, as a Kubernetes JobSet.
 #
-# Rendered per run by `python launch/sweep.py --backend k8s ...`, or by hand (each dollar-brace field is an
+# Rendered per run by `broncho sweep --backend k8s ...`, or by hand (each dollar-brace field is an
 # environment variable):
 #   export JOB_NAME=broncho-reactive IMAGE=registry/broncho-jax:latest NUM_PROCESSES=2 GPUS_PER_POD=8 \
 #          PVC=broncho-runs DATA_PVC=broncho-data \

@@ -3,7 +3,7 @@
 #
 #   sbatch launch/slurm/train.sbatch --config experiments/reactive.py:paper --workdir runs/reactive_paper
 #   sbatch --nodes=4 launch/slurm/train.sbatch --config ... --workdir ...      # 4 nodes x 8 GPUs = 32 processes
-#   python launch/sweep.py --config experiments/reactive.py:paper --backend slurm   # an array job of this script
+#   broncho sweep --config experiments/reactive.py:paper --backend slurm   # an array job of this script
 #
 # jax.distributed.initialize() auto-detects SLURM (broncho_jax.train.distributed calls it when SLURM_NTASKS > 1):
 # the coordinator is the first node of the step, the process id is SLURM_PROCID, and each task takes local
@@ -31,7 +31,7 @@ if [[ -n "${SWEEP_ARGS_FILE:-}" ]]; then
   [[ -n "${SLURM_ARRAY_TASK_ID:-}" ]] || { echo "SWEEP_ARGS_FILE is set but this is not an array task" >&2; exit 2; }
   line=$(sed -n "$((SLURM_ARRAY_TASK_ID + 1))p" "$SWEEP_ARGS_FILE")
   [[ -n "$line" ]] || { echo "no line $((SLURM_ARRAY_TASK_ID + 1)) in $SWEEP_ARGS_FILE" >&2; exit 2; }
-  # launch/sweep.py wrote the line with shlex.join: every word is quoted, nothing in it expands.
+  # `broncho sweep` wrote the line with shlex.join: every word is quoted, nothing in it expands.
   eval "args=($line)"
 fi
 usage="usage: sbatch $0 --config experiments/FILE.py[:arg] --workdir DIR [--config.k=v ...]"

@@ -11,10 +11,13 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from broncho_jax import configs, diffusion, export
+from broncho_jax import configs, export
+from broncho_jax.models import diffusion
 from broncho_jax.agents import critic as critic_lib
+from broncho_jax.export import critic as critic_export
 from broncho_jax.agents.consensus import Consensus, StrategicProposal
-from broncho_jax.models import dit as dit_lib, lpips as lpips_lib, reactive
+from broncho_jax.models import dit as dit_lib, reactive
+from broncho_jax.metrics import lpips as lpips_lib
 from broncho_jax.runtime import bundle as bundle_lib
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -38,7 +41,7 @@ def _frames(n, seed):
 def tiny_params():
   vae_cfg = configs.load_config(os.path.join(REPO, "experiments/vae.py:tiny"))
   wm_cfg = configs.load_config(os.path.join(REPO, "experiments/world_model.py:tiny"))
-  params = critic_lib.params_from_configs(vae_cfg, wm_cfg, seed=0)
+  params = critic_export.params_from_configs(vae_cfg, wm_cfg, seed=0)
   # adaLN-Zero: a fresh DiT predicts exactly zero noise, whatever the actions. Perturb every weight so the
   # rollouts (and the scores) depend on the candidates; otherwise every equality below would be vacuous.
   rng = np.random.default_rng(3)
@@ -112,9 +115,10 @@ def test_bad_input_is_a_clear_error(critic, inputs, what, args, match):
     critic(*args(*inputs))
 
 
-def test_critic_module_keeps_the_agents_package_flax_free():
+def test_the_agents_package_loads_without_the_critic_or_flax():
+  """The runtime imports `broncho_jax.agents` (preop, LLM, consensus); the critic's decision needs the models
+  and flax, so the package must not import it: the runtime runs the critic a bundle exported."""
   code = ("import json, sys; import broncho_jax.agents; a = 'broncho_jax.agents.critic' in sys.modules; "
-          "import broncho_jax.agents.critic; "
           "print(json.dumps([a, sorted({m.split('.')[0] for m in sys.modules} & "
           "{'flax', 'optax', 'orbax', 'grain', 'tensorflow_datasets'})]))")
   out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=REPO,
@@ -131,14 +135,12 @@ def _tiny_policy():
   return model, cfg
 
 
-def test_exported_critic_equals_the_jitted_one(critic, inputs, reference_scores, tmp_path, monkeypatch):
+def test_exported_critic_equals_the_jitted_one(critic, inputs, reference_scores, tmp_path):
   """Through export_bundle's hook, loaded by the runtime and called by the consensus as it is in the loop:
   2 candidates (llm plan, reactive repeated) and the runtime's history (symbolic shapes in the artifact)."""
-  monkeypatch.setattr(export, "_CRITIC_EXPORTER", None)   # restored after the test
-  critic_lib.use_world_model(None, "", critic=critic)
   model, cfg = _tiny_policy()
   out = str(tmp_path / "bundle")
-  manifest = export.export_bundle("", out, model=model, config=cfg, include_critic=True)
+  manifest = export.export_bundle("", out, model=model, config=cfg, critic=critic)
   entry = manifest["critic"]
   assert entry["function"] == critic_lib.CRITIC_FUNCTION and entry["lower_is_better"] and entry["steps"] == 2
   assert manifest["functions"][entry["function"]]["inputs"]["candidates"]["shape"] == ["k", 2]
@@ -159,9 +161,9 @@ def test_export_critic_adds_to_an_existing_bundle(critic, tmp_path):
   out = str(tmp_path / "bundle")
   export.export_bundle("", out, model=model, config=cfg)
   assert bundle_lib.load_bundle(out).critic is None
-  manifest = critic_lib.export_critic(None, "", out, critic=critic)
+  manifest = critic_export.export_critic(None, "", out, critic=critic)
   b = bundle_lib.load_bundle(out)                         # hashes and digest of the rewritten manifest verify
   assert b.critic is not None and manifest["critic"]["ddim_steps"] == 2
   assert set(b.functions) == {"policy_step", critic_lib.CRITIC_FUNCTION}
   with pytest.raises(FileExistsError):
-    critic_lib.export_critic(None, "", out, critic=critic)
+    critic_export.export_critic(None, "", out, critic=critic)

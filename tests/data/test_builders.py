@@ -13,7 +13,8 @@ import pytest
 
 from broncho_jax import actions as A
 from broncho_jax import cli
-from data_pipeline import build, corpus, generate, recorded, schema, tfds_io
+from broncho_jax.formats import recorded
+from data_pipeline import build, corpus, generate, schema, tfds_io
 
 SCALE = 0.003
 CFG = generate.GenConfig(flights_per_batch=4, max_steps=400, render_chunk=32)

@@ -7,7 +7,9 @@ import pytest
 
 from broncho_jax import actions as A
 from broncho_jax.eval import closed_loop
-from data_pipeline import build, dagger, recorded, tfds_io
+from broncho_jax.formats import recorded
+from data_pipeline import build, tfds_io
+from broncho_jax.workflows import dagger
 
 
 def _forward_agent(hist, goal, active):

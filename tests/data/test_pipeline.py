@@ -12,10 +12,12 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
+from broncho_jax.formats.episode import make_episode
 from broncho_jax.actions import Action, NUM_ACTIONS
 from data_pipeline import augment, pipeline, sources, tfds_io
+from broncho_jax.constants import FRAME_HW
 
-H, W = 64, 85
+H, W = FRAME_HW
 
 
 class PipelineTestData(tfds_io.StepDatasetBuilder):
@@ -35,14 +37,9 @@ def _episode(ep: int, length: int, trajectory: str, domain: str, rng: np.random.
   acceptable[np.arange(length), action] = True
   acceptable[:, Action.LEFT] = True  # asymmetric sets, so a left/right swap is visible in the bits
   executed = np.where(np.arange(length) % 3 == 2, (action + 1) % NUM_ACTIONS, action)
-  first, last = np.zeros(length, bool), np.zeros(length, bool)
-  first[0], last[-1] = True, True
-  return {"observation/image": img, "observation/goal": goal,
-          "observation/pose": np.zeros((length, 7), np.float32), "action": action, "executed_action": executed,
-          "acceptable": acceptable, "is_first": first, "is_last": last,
-          "generation": np.arange(length) // 4, "subgoal_index": np.arange(length) // 4,
-          "contact": np.zeros(length, bool), "domain": domain, "tree_id": "tree0", "target": "RB1",
-          "trajectory_id": trajectory, "source": "test"}
+  return make_episode(img, goal, action, executed_action=executed, acceptable=acceptable,
+                      generation=np.arange(length) // 4, subgoal_index=np.arange(length) // 4, domain=domain,
+                      trajectory_id=trajectory)
 
 
 def _build(root, name: str, episodes: list[dict]) -> str:

@@ -6,7 +6,8 @@ from flax import nnx
 from broncho_jax.actions import Action, NUM_ACTIONS
 from broncho_jax.models import cyclegan as cg
 from broncho_jax.train.tasks import cyclegan as cyclegan_task
-from data_pipeline import builders, pipeline, schema, sources, synthesis, tfds_io
+from data_pipeline import builders, pipeline, schema, sources, tfds_io
+from data_pipeline import synthesis
 
 T = 6
 BLOCKED = 3  # in episode 0 the wall blocks step 3's move completely: post = pre, acceptable = {switch}

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import precision_recall_fscore_support
 
-from broncho_jax.eval import offline
+from broncho_jax.metrics import offline
 
 
 def _data(n=400, seed=0):

@@ -10,7 +10,8 @@ import textwrap
 import pytest
 import yaml
 
-from broncho_jax import cli, configs, launch_sweep as ls
+from broncho_jax import cli, configs
+from broncho_jax.workflows import sweep as ls
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SCRIPTS = ["launch/local.sh", "launch/slurm/train.sbatch", "launch/tpu_vm.sh"]

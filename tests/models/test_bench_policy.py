@@ -3,7 +3,8 @@ with torch importable, the PyTorch eager baseline's keys and its network (the sa
 import numpy as np
 import pytest
 
-from broncho_jax.models import bench_policy, bench_torch
+from broncho_jax.bench import policy as bench_policy
+from broncho_jax.bench import torch_policy as bench_torch
 from broncho_jax.models.gnm import build_policy
 from broncho_jax.models.reactive import count_params, reactive_config
 from tests.model_helpers import assert_input_dependent
@@ -64,7 +65,8 @@ def test_the_torch_baseline_computes_what_ours_does(torch):
 
   from flax import nnx
 
-  from broncho_jax.models import policy_step, torch_import, torch_reference
+  from broncho_jax.models import policy_step, torch_import
+  from broncho_jax.bench import torch_reference
   from broncho_jax.models.reactive import ReactiveAgent
   cfg = reactive_config("tiny", normalize=False)
   rng = np.random.default_rng(0)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from broncho_jax import diffusion
+from broncho_jax.models import diffusion
 from broncho_jax.actions import NUM_ACTIONS
 from broncho_jax.models import dit, vae
 

@@ -17,9 +17,10 @@ import skimage.data
 import skimage.filters
 import skimage.transform
 
-from broncho_jax.models import lpips as L
+from broncho_jax.metrics import lpips as L
+from broncho_jax.constants import FRAME_HW
 
-H, W = 64, 85
+H, W = FRAME_HW
 PACKAGE_NAMES = {"alex": "alexnet", "vgg": "vgg16"}
 _distance = jax.jit(L.lpips_distance)
 

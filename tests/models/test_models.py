@@ -19,8 +19,9 @@ from broncho_jax.models.layers import BatchNorm, Dense, matmul, quantize_int8
 from broncho_jax.models.gnm import GNM, build_policy, gnm_config
 from broncho_jax.models.reactive import ActionHead, ReactiveAgent, ReactiveConfig, count_params, reactive_config
 from tests.model_helpers import assert_input_dependent, calibrate_bn, randomize_bn
+from broncho_jax.constants import FRAME_HW
 
-H, W = 64, 85
+H, W = FRAME_HW
 
 
 def _images(seed, shape):
@@ -274,7 +275,7 @@ def tref():
   torch = pytest.importorskip("torch", exc_type=ImportError)   # also skip a torch that fails to import
   torch.set_num_threads(1)
   torch.manual_seed(0)
-  from broncho_jax.models import torch_reference
+  from broncho_jax.bench import torch_reference
   return torch, torch_reference
 
 

@@ -1,7 +1,8 @@
 """`broncho bench runtime`: exported bundles timed through the runtime's Policy.step, on the tiny variant."""
 import json
 
-from broncho_jax import bench_runtime, cli
+from broncho_jax import cli
+from broncho_jax.bench import runtime as bench_runtime
 
 
 def test_bench_runtime_times_each_exported_format(tmp_path):

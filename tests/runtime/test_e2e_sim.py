@@ -15,7 +15,8 @@ from broncho_jax.runtime.recorder import RUNTIME_LOG, Recorder
 from broncho_jax.runtime.robots import SimRobot, SimWorld
 from broncho_jax.runtime.run import teleop_session
 from broncho_jax.runtime.teleop import ScriptedKeys
-from data_pipeline import build, pipeline, recorded
+from broncho_jax.formats import recorded
+from data_pipeline import build, pipeline
 
 
 def test_run_bundle_records_an_episode_the_pipeline_reads(mem_bundle, tmp_path, capsys):

@@ -10,7 +10,7 @@ import pytest
 from flax import nnx
 
 from broncho_jax import actions as A, configs, export
-from broncho_jax.eval import policies
+from broncho_jax.train import restore
 from broncho_jax.models import gnm, policy_step as PS, reactive
 from broncho_jax.runtime import bundle as bundle_lib
 from tests.model_helpers import assert_input_dependent, calibrate_bn
@@ -41,7 +41,7 @@ def _steps_beside_stream_step(bundle, params):
 
 
 def test_exported_step_equals_training_model_through_a_goal_change(tiny_run, tiny_bundle):
-  config, task, model = policies.load_run(tiny_run)
+  config, task, model = restore.load_run(tiny_run)
   full_forward = nnx.jit(lambda m, batch: task.logits(m, batch))
   seen = []
   for hist, goal, _, got in _steps_beside_stream_step(bundle_lib.load_bundle(tiny_bundle), PS.stream_params(model)):
@@ -126,7 +126,7 @@ def test_gnm_history_step_export(tmp_path):
 
 
 def test_export_refuses_an_unknown_task_and_an_existing_bundle(tiny_run, tiny_bundle, tmp_path):
-  config, _, model = policies.load_run(tiny_run)
+  config, _, model = restore.load_run(tiny_run)
   bad = ml_collections.ConfigDict(config.to_dict())
   bad.task = "vae"
   with pytest.raises(ValueError, match="task 'vae' has no policy export"):
@@ -141,7 +141,7 @@ def test_int8_bundle_runs_the_quantized_step_close_to_float32(tiny_run, tiny_bun
   out = str(tmp_path / "int8")
   man = export.export_bundle(tiny_run, out, quantize="int8")
   assert man["quantize"] == "int8" and read_manifest(tiny_bundle)["quantize"] == "float32"
-  _, _, model = policies.load_run(tiny_run)
+  _, _, model = restore.load_run(tiny_run)
   params = PS.quantized_params(model, "int8")
   quantized = {n for n, w in export.split_weights(params)[1].items() if w.dtype == np.int8}
   weights = bundle_lib.load_npz(os.path.join(out, "policy_step.weights.npz"))

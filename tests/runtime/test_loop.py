@@ -6,7 +6,7 @@ import numpy as np
 from broncho_jax import actions as A
 from broncho_jax.runtime.loop import ControlLoop, Decision, FakeClock
 from broncho_jax.runtime.recorder import Recorder
-from data_pipeline import recorded
+from broncho_jax.formats import recorded
 from tests.runtime.conftest import varied_frames
 from tests.runtime.fakes import ListCamera, LogRobot, ScriptedPolicy
 

@@ -10,9 +10,10 @@ import pytest
 from skimage.transform import resize
 
 from broncho_jax.sim import artifacts as A
-from broncho_jax.sim.ssim import ssim_batch
+from broncho_jax.metrics.ssim import ssim_batch
+from broncho_jax.constants import FRAME_HW
 
-H, W = 64, 85
+H, W = FRAME_HW
 
 
 def synthetic_endoscopy(rng: np.random.Generator, h: int = H, w: int = W):

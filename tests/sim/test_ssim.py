@@ -7,7 +7,7 @@ from hypothesis import given, settings, strategies as st
 from scipy import ndimage
 from skimage.metrics import structural_similarity
 
-from broncho_jax.sim.ssim import best_pair, gaussian_filter_hw, ssim, ssim_batch, ssim_map, ssim_matrix
+from broncho_jax.metrics.ssim import best_pair, gaussian_filter_hw, ssim, ssim_batch, ssim_map, ssim_matrix
 
 TOL = 1e-4
 

@@ -109,12 +109,12 @@ def test_class_weighted_loss_matches_sklearn_weighted_log_loss(data_dir):
 def test_gnm_config_trains_the_baseline_through_the_same_core(data_dir, tmp_path):
   """experiments/gnm.py: the reactive agent's data, loss and benchmark with the GNM network swapped in; the run
   loads back as a GNM for the closed-loop harness."""
-  from broncho_jax.eval import policies
+  from broncho_jax.train import restore
   from broncho_jax.models import gnm
   cfg = configs.load_config(f"experiments/gnm.py:tiny,data_dir={data_dir},scale={SCALE}")
   assert cfg.task == "gnm" and cfg.model.context_size == cfg.input.history
   loop.train(cfg, str(tmp_path), tasks.get_task("gnm"), progress=False)
   rows = metrics.read_metrics(str(tmp_path))
   assert any("eval/phantom_heldout/accuracy" in r for r in rows)
-  _, _, model = policies.load_run(str(tmp_path))
+  _, _, model = restore.load_run(str(tmp_path))
   assert isinstance(model, gnm.GNM)

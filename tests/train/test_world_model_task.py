@@ -10,12 +10,14 @@ import numpy as np
 import pytest
 
 from broncho_jax import configs
+from broncho_jax.formats.episode import make_episode
 from broncho_jax.actions import Action, NUM_ACTIONS
 from broncho_jax.train import loop, metrics, tasks
 from broncho_jax.train.tasks import world_model as wm_task
 from data_pipeline import builders, sources, tfds_io, world_model_input as wmi
+from broncho_jax.constants import FRAME_HW
 
-H, W = 64, 85
+H, W = FRAME_HW
 
 
 class WorldModelTestData(tfds_io.StepDatasetBuilder):
@@ -33,14 +35,8 @@ def _episode(ep: int, length: int, rng: np.random.Generator) -> dict:
   acceptable = np.zeros((length, NUM_ACTIONS), bool)
   acceptable[np.arange(length), action] = True
   executed = np.where(np.arange(length) % 3 == 2, (action + 1) % NUM_ACTIONS, action)
-  first, last = np.zeros(length, bool), np.zeros(length, bool)
-  first[0], last[-1] = True, True
-  return {"observation/image": img, "observation/goal": img[::-1].copy(),
-          "observation/pose": np.zeros((length, 7), np.float32), "action": action, "executed_action": executed,
-          "acceptable": acceptable, "is_first": first, "is_last": last,
-          "generation": np.zeros(length, np.int64), "subgoal_index": np.zeros(length, np.int64),
-          "contact": np.zeros(length, bool), "domain": "phantom", "tree_id": "tree0", "target": "RB1",
-          "trajectory_id": f"traj{ep}", "source": "test"}
+  return make_episode(img, img[::-1].copy(), action, executed_action=executed, acceptable=acceptable,
+                      trajectory_id=f"traj{ep}")
 
 
 @pytest.fixture(scope="module")

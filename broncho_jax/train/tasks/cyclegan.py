@@ -13,12 +13,8 @@ from __future__ import annotations
 
 import copy
 import functools
-import json
-import os
 
 import jax
-import ml_collections
-import numpy as np
 from flax import nnx
 
 from broncho_jax.models import cyclegan as cg
@@ -48,49 +44,24 @@ class CycleGANTask:
     ev = config.get("evals", {}).get("style")
     if ev is None or not ev.get("path"):
       return {}
-    from broncho_jax.eval import style_transfer_eval as ste
+    from broncho_jax.metrics import image as image_metrics
+    from data_pipeline import synthesis
     pairs = _cached_pairs(ev.path, int(ev.n), ev.get("split", "val"), float(config.input.val_fraction),
                           config.input.split_salt)
     translate = lambda real: eval_fn({"real": real})["translated"]  # noqa: E731
-    translated = ste.translate_all(translate, pairs["post"], int(ev.get("batch_size", 16)), progress=False)
-    res = ste.quality_metrics(pairs["post"], translated, pairs["true_virtual"])
+    translated = synthesis.translate_all(translate, pairs["post"], int(ev.get("batch_size", 16)), progress=False)
+    res = image_metrics.quality_metrics(pairs["post"], translated, pairs["true_virtual"])
     return {f"eval/style/{k}": v for k, v in res.items()}
 
 
 @functools.lru_cache(maxsize=2)
 def _cached_pairs(path: str, n: int, split: str, val_fraction: float, salt: str) -> dict:
   # Rendering the true virtual views once per process: every periodic eval then only runs the generator.
-  from broncho_jax.eval import style_transfer_eval as ste
-  return ste.paired_frames(path, n, split=split, val_fraction=val_fraction, split_salt=salt)
+  from data_pipeline import unpaired_input
+  return unpaired_input.paired_frames(path, n, split=split, val_fraction=val_fraction, split_salt=salt)
 
 
 # ------------------------------------------------------------------------------------------ a trained model
-def load_config(workdir: str) -> ml_collections.ConfigDict:
-  path = os.path.join(workdir, "config.json")
-  if not os.path.exists(path):
-    raise FileNotFoundError(f"{workdir}: no config.json (not a training work directory)")
-  with open(path) as f:
-    return ml_collections.ConfigDict(json.load(f))
-
-
-def restore_model(workdir: str, step: int | None = None) -> tuple[cg.CycleGAN, int]:
-  """(CycleGAN with the checkpointed weights of `workdir`, its step); the latest checkpoint by default."""
-  from broncho_jax.train import checkpoint as ckpt_lib, optim, state as state_lib
-  config = load_config(workdir)
-  if config.get("task") != "cyclegan":
-    raise ValueError(f"{workdir}: config.task is {config.get('task')!r}, not 'cyclegan'")
-  task = CycleGANTask()
-  opt_cfg = config.opt
-  opt_cfg.total_steps = int(config.train.steps)
-  graphdef, state = state_lib.init_state(task, config, optim.make_optimizer(opt_cfg), int(config.seed))
-  ckpt = ckpt_lib.Checkpointer(os.path.join(workdir, "checkpoints"), async_save=False)
-  try:
-    state = ckpt.restore(ckpt_lib.abstract_like(state), step=step)
-  finally:
-    ckpt.close()
-  return nnx.merge(graphdef, state.params, state.model_state), int(np.asarray(state.step))
-
-
 def make_translate_fn(model: cg.CycleGAN):
   """A jitted uint8 (B, H, W, 3) real -> uint8 virtual-style function of the model's G_rv (params as arguments)."""
   graphdef, params = nnx.split(model.g_rv)

@@ -15,7 +15,7 @@ import numpy as np
 import optax
 from flax import nnx
 
-from broncho_jax.eval import offline
+from broncho_jax.metrics import offline
 
 
 class ReactiveTask:

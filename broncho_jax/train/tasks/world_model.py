@@ -14,18 +14,16 @@ ignores its actions scores the same on both: the known failure this measures).
 from __future__ import annotations
 
 import functools
-import json
 import logging
-import os
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from broncho_jax import diffusion
+from broncho_jax.models import diffusion
 from broncho_jax.models import dit as dit_lib, vae as vae_lib
-from broncho_jax.sim.ssim import ssim_batch
+from broncho_jax.metrics.ssim import ssim_batch
 
 
 class VAETask:
@@ -95,21 +93,16 @@ def _frame_input(config, local_batch, process_index, process_count):
 # ------------------------------------------------------------------------------------------------------ DiT
 def load_frozen_vae(vae_workdir: str):
   """(graphdef, params, rest) of the latest (EMA if kept) checkpoint of a `vae` run, for pure encode/decode."""
-  from broncho_jax.eval import policies
+  from broncho_jax.train import restore   # local: restore imports the task registry, which imports this module
   if not vae_workdir:
     raise ValueError("config.model.vae_workdir is empty: the dit task needs a trained vae run directory")
-  config, _, model = policies.load_run(vae_workdir)
-  if config.task != "vae":
-    raise ValueError(f"{vae_workdir} is a {config.task!r} run, not a vae run")
+  _, _, model = restore.load_run(vae_workdir, task="vae")
   return nnx.split(model, nnx.Param, ...)
 
 
 def vae_latent_shape(vae_workdir: str) -> tuple[int, int, int]:
-  path = os.path.join(vae_workdir, "config.json")
-  if not os.path.exists(path):
-    raise FileNotFoundError(f"{vae_workdir}: no config.json (not a vae run directory)")
-  with open(path) as f:
-    return vae_lib.VAEConfig.from_dict(json.load(f)["model"]).latent_shape
+  from broncho_jax.train import restore
+  return vae_lib.VAEConfig.from_dict(restore.read_config(vae_workdir, task="vae").model).latent_shape
 
 
 @functools.lru_cache(maxsize=None)

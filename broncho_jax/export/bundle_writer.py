@@ -13,7 +13,8 @@ The manifest (docs/bundle_format.md) records versions, every input/output shape 
 enum, the run config and the SHA-256 of every file; `runtime/bundle.py` refuses anything that disagrees.
 
 `export_function(name, fn, example_args, weights)` on a `BundleWriter` is the hook every exported function
-goes through; the world-model critic's export will reuse it and fill the manifest's `critic` slot.
+goes through; the world-model critic's export (export/critic.py) reuses it and fills the manifest's `critic`
+slot.
 """
 from __future__ import annotations
 
@@ -30,17 +31,14 @@ from flax import nnx
 
 from broncho_jax import actions as A
 from broncho_jax.models import policy_step as PS
+from broncho_jax.train import restore
 # The format's constants and hashing live with the loader, so writer and reader cannot drift apart.
 from broncho_jax.runtime.bundle import (BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, INITIAL_STATE_FILE, MANIFEST_FILE,
                                         POLICY_ARGS, POLICY_FUNCTION, POLICY_OUTPUTS, canonical_manifest_digest,
                                         named_specs, path_name, sha256_file)
-from broncho_jax.sim.camera import MODEL_HEIGHT, MODEL_WIDTH
+from broncho_jax.constants import FRAME_HEIGHT, FRAME_WIDTH
 
-IMAGE_SHAPE = (MODEL_HEIGHT, MODEL_WIDTH, 3)
-
-# The critic's exporter registers itself here (see `register_critic_exporter`); export_bundle calls it.
-_CRITIC_EXPORTER: Callable[["BundleWriter", str], dict] | None = None
-
+IMAGE_SHAPE = (FRAME_HEIGHT, FRAME_WIDTH, 3)
 
 class BundleWriter:
   """Collects exported functions into `out_dir`; `finish()` writes the manifest with every file's hash."""
@@ -108,12 +106,6 @@ class BundleWriter:
     return manifest
 
 
-def register_critic_exporter(fn: Callable[[BundleWriter, str], dict]) -> None:
-  """The critic's export (written elsewhere) registers `fn(writer, workdir) -> manifest critic entry`."""
-  global _CRITIC_EXPORTER
-  _CRITIC_EXPORTER = fn
-
-
 # ------------------------------------------------------------------------------------- policy step
 def split_weights(params: PS.StreamParams):
   """(graphdef, flat weights {name: array}, treedef, rng state) of a prepared policy."""
@@ -154,30 +146,24 @@ def initial_state(params: PS.StreamParams, kind: str, batch_size: int = 1) -> di
   return PS.init_history_state(params, batch_size, IMAGE_SHAPE[:2])._asdict()
 
 
-def _latest_step(workdir: str) -> int | None:
-  ckpt = os.path.join(workdir, "checkpoints")
-  steps = [int(d) for d in os.listdir(ckpt) if d.isdigit()] if os.path.isdir(ckpt) else []
-  return max(steps) if steps else None
-
-
-def export_bundle(workdir: str, out_dir: str, *, include_critic: bool = False, batch_size: int | str = 1,
+def export_bundle(workdir: str, out_dir: str, *, critic=None, batch_size: int | str = 1,
                   platforms: tuple[str, ...] = ("cpu",), overwrite: bool = False, model=None,
                   config=None, quantize: str = "float32") -> dict:
   """Exports the latest checkpoint of a reactive/GNM run to a bundle directory; returns the manifest.
 
   `batch_size` 1 (the robot) or "b" for a symbolic batch (batched simulation). `platforms` are the
   backends the StableHLO is lowered for (e.g. ("cpu", "cuda")). `model`/`config` skip restoring the
-  checkpoint (tests and in-memory models); otherwise `eval.policies.load_run(workdir)` restores it.
+  checkpoint (tests and in-memory models); otherwise `train.restore.load_run(workdir)` restores it.
+  `critic`: an `agents.critic.Critic` (export.critic.load_critic / random_critic) exported beside the policy.
   `quantize` is the weight format of the step (`policy_step.QUANTIZATIONS`): "float32" as trained,
   "bf16" dot kernels, or "int8" (`policy_step.INT8_STEP`: the head's Dense layers and the wide pointwise
   convs, ~0.6-0.7x the float32 step's latency on a CPU). The runtime runs every format alike: the
   dequantisation is inside the exported function. Check a quantized run closed-loop before flying it
-  (`python -m broncho_jax.eval.flight_report --run R --quantize int8` flies the same weights).
+  (`broncho flight-report --run R --quantize int8` flies the same weights).
   """
   PS.check_quantization(quantize)   # before restoring anything
   if model is None:
-    from broncho_jax.eval import policies  # local: pulls in orbax and the trainer
-    config, _, model = policies.load_run(workdir)
+    config, _, model = restore.load_run(workdir)
   task = str(config.task)
   kind = {"reactive": "stream", "gnm": "history"}.get(task)
   if kind is None:
@@ -199,12 +185,10 @@ def export_bundle(workdir: str, out_dir: str, *, include_critic: bool = False, b
                          arg_names=POLICY_ARGS, out_names=POLICY_OUTPUTS)
   np.savez(os.path.join(out_dir, INITIAL_STATE_FILE), **{k: np.asarray(v) for k, v in state.items()})
   writer.files.append(INITIAL_STATE_FILE)
-  critic = None
-  if include_critic:
-    if _CRITIC_EXPORTER is None:
-      raise NotImplementedError("include_critic=True but no critic exporter is registered "
-                                "(broncho_jax.export.register_critic_exporter)")
-    critic = _CRITIC_EXPORTER(writer, workdir)
+  critic_entry = None
+  if critic is not None:
+    from broncho_jax.export import critic as critic_export   # local: critic.py builds on this module's writer
+    critic_entry = critic_export.export_to_writer(writer, critic)
   cfg = config.to_dict() if hasattr(config, "to_dict") else dict(config)
   mcfg = cfg.get("model", {})
   return writer.finish({
@@ -213,6 +197,6 @@ def export_bundle(workdir: str, out_dir: str, *, include_critic: bool = False, b
       "fusion": mcfg.get("fusion") if kind == "stream" else None, "top_k": PS.MAX_TOP_K,
       "quantize": quantize,
       "batch_size": batch_size if isinstance(batch_size, str) else int(batch_size),
-      "policy": POLICY_FUNCTION, "critic": critic, "config": json.loads(json.dumps(cfg, default=str)),
+      "policy": POLICY_FUNCTION, "critic": critic_entry, "config": json.loads(json.dumps(cfg, default=str)),
       "source": {"workdir": os.path.abspath(workdir) if workdir else None, "checkpoint_step":
-                 _latest_step(workdir) if workdir else None}})
+                 restore.latest_step(workdir) if workdir else None}})

@@ -39,10 +39,8 @@ def _stage_train(out: str, scale: float, steps: int) -> str:
   from broncho_jax import configs
   from broncho_jax.train import loop, tasks
   workdir = os.path.join(out, "reactive")
-  if not os.path.exists("experiments/reactive.py"):
-    raise FileNotFoundError("run the demo from the repository root (it trains experiments/reactive.py:small)")
-  cfg = configs.load_config(f"experiments/reactive.py:small,data_dir={os.path.join(out, 'data')},"
-                            f"scale={scale},corpus=phantoms")
+  cfg = configs.load_config(configs.experiment_spec(
+      "reactive.py", f"small,data_dir={os.path.join(out, 'data')},scale={scale},corpus=phantoms"))
   cfg.train.steps, cfg.train.ckpt_every, cfg.train.eval_every = steps, max(steps // 4, 1), 0
   cfg.opt.warmup_steps = min(int(cfg.opt.warmup_steps), steps // 10)
   cfg.evals = {}
@@ -86,7 +84,7 @@ def _expert_trials(targets, max_steps: int):
 
 def _records(flights: list[dict], experts) -> list:
   from broncho_jax.eval import metrics
-  from data_pipeline import recorded
+  from broncho_jax.formats import recorded
   out = []
   for e in experts:
     out.append(metrics.record_from_trial(e, "expert"))
@@ -102,7 +100,7 @@ def _records(flights: list[dict], experts) -> list:
 
 
 def write_flight_video(path: str, episode_dir: str, fps: int = 8) -> str:
-  from data_pipeline import recorded
+  from broncho_jax.formats import recorded
   ep = recorded.read_episode(episode_dir)
   names = ["fwd", "back", "left", "right", "up", "down", "switch"]
   frames = []

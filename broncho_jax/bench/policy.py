@@ -38,11 +38,13 @@ import optax
 from flax import nnx
 
 from broncho_jax import allocator, timing
-from broncho_jax.models import bench_torch, policy_step
+from broncho_jax.models import policy_step
+from broncho_jax.bench import torch_policy as bench_torch
 from broncho_jax.models.gnm import build_policy
 from broncho_jax.models.reactive import count_params
+from broncho_jax.constants import FRAME_HW
 
-def random_batch(key: jax.Array, batch: int, context: int, hw: tuple[int, int] = (64, 85),
+def random_batch(key: jax.Array, batch: int, context: int, hw: tuple[int, int] = FRAME_HW,
                  num_actions: int = 7) -> dict[str, jax.Array]:
   k1, k2, k3 = jax.random.split(key, 3)
   action = jax.random.randint(k3, (batch,), 0, num_actions)
@@ -69,7 +71,7 @@ class _StreamCase:
 
 
 def bench_streams(cases: dict[str, tuple[nnx.Module, dict]], steps: int = 100, warmup: int = 5,
-                  hw: tuple[int, int] = (64, 85), seed: int = 0, chunk: int = 10,
+                  hw: tuple[int, int] = FRAME_HW, seed: int = 0, chunk: int = 10,
                   extra: dict[str, Callable[[], Any]] | None = None) -> dict[str, tuple[float, float]]:
   """{name: (p50, p99) ms} of batch-1 streaming steps, a fresh frame each call and the goal unchanged.
 
@@ -161,7 +163,7 @@ def benchmark_policy(variant: str = "paper", stream_steps: int = 100, train_step
   return out
 
 
-def int8_agreement(model: nnx.Module, batch: int = 64, hw: tuple[int, int] = (64, 85), seed: int = 0
+def int8_agreement(model: nnx.Module, batch: int = 64, hw: tuple[int, int] = FRAME_HW, seed: int = 0
                    ) -> tuple[float, float]:
   """(top-1 agreement, max |logit difference| / max |logit|) of the int8 against the float32 forward."""
   rng = np.random.default_rng(seed)

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 from skimage.metrics import structural_similarity
 
-from broncho_jax.eval import style_transfer_eval as ste
+from broncho_jax.eval import style_transfer as ste
+from broncho_jax.metrics import image as image_metrics
+from data_pipeline import synthesis
 from data_pipeline import schema, unpaired_input
 
 
@@ -23,14 +25,14 @@ def test_quality_metrics_match_scikit_image_and_sign_the_gain():
   # "translated" = the virtual frame plus mild noise: closer than the unrelated real frame by construction.
   noise = np.random.default_rng(2).integers(-8, 9, virtual.shape)
   translated = np.clip(virtual.astype(int) + noise, 0, 255).astype(np.uint8)
-  res = ste.quality_metrics(real, translated, virtual)
+  res = image_metrics.quality_metrics(real, translated, virtual)
   ref_tr = np.mean([_skimage_ssim(t, v) for t, v in zip(translated, virtual)])
   ref_raw = np.mean([_skimage_ssim(r, v) for r, v in zip(real, virtual)])
   assert res["ssim_translated"] == pytest.approx(ref_tr, abs=1e-4)
   assert res["ssim_raw"] == pytest.approx(ref_raw, abs=1e-4)
   assert res["ssim_gain"] > 0 and res["ssim_win_rate"] == 1.0 and res["n"] == 5
   with pytest.raises(ValueError, match="shapes differ"):
-    ste.quality_metrics(real, translated[:3], virtual)
+    image_metrics.quality_metrics(real, translated[:3], virtual)
 
 
 def test_translate_all_pads_the_last_batch_and_keeps_order():
@@ -41,7 +43,7 @@ def test_translate_all_pads_the_last_batch_and_keeps_order():
     seen.append(len(batch))
     return 255 - batch
 
-  out = ste.translate_all(translate, images, batch_size=3, progress=False)
+  out = synthesis.translate_all(translate, images, batch_size=3, progress=False)
   np.testing.assert_array_equal(out, 255 - images)
   assert seen == [3, 3, 3]  # one compiled shape
 

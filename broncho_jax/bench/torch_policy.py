@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from broncho_jax.models.reactive import ReactiveConfig
+from broncho_jax.constants import FRAME_HW
 
 FORMATS = ("nchw", "channels_last")
 
@@ -32,13 +33,13 @@ def _torch():
   return torch
 
 
-def build_torch_vint(cfg: ReactiveConfig, hw: tuple[int, int] = (64, 85), seed: int = 0):
+def build_torch_vint(cfg: ReactiveConfig, hw: tuple[int, int] = FRAME_HW, seed: int = 0):
   """ViNT in torch with our config's sizes (fusion, context, widths, transformer and MLP dims), padded SAME for
   (h, w) = `hw` as ours is (ViNT's static 224x224 pads would make the last maps 2x2 instead of 2x3 at 64x85)."""
   if cfg.mask != "full":
     raise ValueError("the torch reference runs ViNT's full attention mask only")
   torch = _torch()
-  from broncho_jax.models import torch_reference
+  from broncho_jax.bench import torch_reference
   torch.manual_seed(seed)
   return torch_reference.ViNT(context=cfg.context_size, width=cfg.width, depth=cfg.depth, d=cfg.d_model,
                               heads=cfg.num_heads, layers=cfg.num_layers, ff=cfg.ff_dim, mlp=cfg.mlp_dims,
@@ -55,7 +56,7 @@ class TorchTrainStep:
   """One eager training step per call: forward in training mode, cross-entropy, backward, AdamW as ViNT
   (lr 5e-4, weight decay 0.01; the same optimiser as `bench_policy.bench_train`), on a fixed random batch."""
 
-  def __init__(self, cfg: ReactiveConfig, batch: int, hw: tuple[int, int] = (64, 85), fmt: str = "nchw",
+  def __init__(self, cfg: ReactiveConfig, batch: int, hw: tuple[int, int] = FRAME_HW, fmt: str = "nchw",
                seed: int = 0):
     torch = self.torch = _torch()
     self.net = _to_format(torch, build_torch_vint(cfg, hw, seed), fmt).train()
@@ -78,7 +79,7 @@ class TorchStreamStep:
   frame (two for early fusion: the goal encoder sees [frame, goal]), the previous frame's embedding and (late
   fusion) the goal's cached, then the transformer and head; inference mode, batch 1."""
 
-  def __init__(self, cfg: ReactiveConfig, hw: tuple[int, int] = (64, 85), fmt: str = "nchw", seed: int = 0,
+  def __init__(self, cfg: ReactiveConfig, hw: tuple[int, int] = FRAME_HW, fmt: str = "nchw", seed: int = 0,
                frames: int = 8):
     if cfg.context_size != 1:
       raise ValueError("the torch streaming step caches one previous frame (context_size 1)")

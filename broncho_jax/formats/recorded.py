@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from broncho_jax import actions as A
-from data_pipeline import schema
+from broncho_jax.formats import episode as schema
 
 FORMAT = "broncho-recorded-episode"
 VERSION = 1

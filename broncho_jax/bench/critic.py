@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from broncho_jax.agents import critic as critic_lib
+from broncho_jax.export import critic as critic_export
 
 CANDIDATES, STEPS = 6, 5
 
@@ -69,7 +70,7 @@ def _flops(stage) -> float:
 def decision_flops(variant: str = "paper", ddim_steps: int = 4, net: str = "alex") -> dict:
   """FLOPs of one decision (6 candidates x 5 steps) at `variant` size from XLA's cost analysis (see above)."""
   from broncho_jax.models import dit as dit_lib
-  params = critic_lib.params_from_configs(*critic_lib.experiment_configs(variant), abstract=True, net=net)
+  params = critic_export.params_from_configs(*critic_export.experiment_configs(variant), abstract=True, net=net)
   if params.max_steps < STEPS:
     raise ValueError(f"{variant}: the DiT rolls out {params.max_steps} steps, the decision needs {STEPS}")
   sds = jax.ShapeDtypeStruct
@@ -102,7 +103,7 @@ def decision_flops(variant: str = "paper", ddim_steps: int = 4, net: str = "alex
 
 def _latent_shape(variant: str) -> tuple[int, int, int]:
   from broncho_jax.models import vae as vae_lib
-  vae_config, _ = critic_lib.experiment_configs(variant)
+  vae_config, _ = critic_export.experiment_configs(variant)
   return tuple(vae_lib.VAEConfig.from_dict(vae_config.model).latent_shape)
 
 
@@ -110,9 +111,9 @@ def benchmark_critic(vae_workdir: str | None = None, dit_workdir: str | None = N
                      calls: int = 10, net: str = "alex", paper: bool = True) -> dict:
   """The `broncho bench critic` figures (+ extras); trained `small` runs if `dit_workdir` is given."""
   if dit_workdir:
-    critic = critic_lib.load_critic(vae_workdir, dit_workdir, ddim_steps=ddim_steps, net=net)
+    critic = critic_export.load_critic(vae_workdir, dit_workdir, ddim_steps=ddim_steps, net=net)
   else:
-    critic = critic_lib.random_critic("small", ddim_steps=ddim_steps, net=net)
+    critic = critic_export.random_critic("small", ddim_steps=ddim_steps, net=net)
   if critic.steps < STEPS:
     raise ValueError(f"the critic's DiT rolls out {critic.steps} steps, the benchmark needs {STEPS}")
   lat = decision_latency(critic, calls=max(int(calls), 10))

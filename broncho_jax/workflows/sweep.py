@@ -1,15 +1,16 @@
 """Sweeps: an experiment's `sweep()` expanded into runs, launched on a backend, and collected into one table.
 
-  python launch/sweep.py --config experiments/reactive.py:tiny --base runs/sweep --backend local --dry-run
-  python launch/sweep.py --config experiments/reactive.py:paper --backend slurm     # writes + prints sbatch
-  python launch/sweep.py --collect --base runs/sweep                                # results.json / results.md
+  broncho sweep --config experiments/reactive.py:tiny --base runs/sweep --backend local --dry-run
+  broncho sweep --config experiments/reactive.py:paper --backend slurm     # writes + prints sbatch
+  broncho sweep --collect --base runs/sweep                                # results.json / results.md
 
 Each run is `broncho train --config <spec> --workdir <dir> --config.k=v ...` with its own work directory
 base/<experiment>/<hash>, the hash of its sorted overrides: re-expanding the same sweep finds the same
 directories, so a re-launched sweep resumes every run from its checkpoint instead of starting over. Overrides
 are applied to the config at expansion time, so a typo fails before a hundred jobs are queued.
 Backends: local (sequential, or N processes at once), SLURM (an array job from launch/slurm/train.sbatch),
-Kubernetes (one JobSet per run from launch/k8s/jobset.yaml). Only the standard library is needed to launch.
+Kubernetes (one JobSet per run from launch/k8s/jobset.yaml). Expanding and launching needs the standard
+library and ml_collections (the configs) only: no training library is imported.
 """
 from __future__ import annotations
 
@@ -28,9 +29,10 @@ import sys
 import time
 from typing import Any, Sequence
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SBATCH_TEMPLATE = os.path.join(REPO_ROOT, "launch", "slurm", "train.sbatch")
-JOBSET_TEMPLATE = os.path.join(REPO_ROOT, "launch", "k8s", "jobset.yaml")
+from broncho_jax.configs import project_path
+
+SBATCH_TEMPLATE = project_path("launch", "slurm", "train.sbatch")
+JOBSET_TEMPLATE = project_path("launch", "k8s", "jobset.yaml")
 MANIFEST = "manifest.json"
 
 
@@ -286,7 +288,7 @@ def results_markdown(rows: Sequence[dict[str, Any]]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Command line (`python launch/sweep.py ...`; `broncho sweep` adds the same arguments)
+# Command line (`broncho sweep ...`; `broncho sweep` adds the same arguments)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -330,12 +332,3 @@ def run_from_args(args) -> dict[str, Any]:
     out["jobsets"], out["submit"] = write_k8s(runs, args.image, num_processes=args.num_processes,
                                               gpus_per_pod=args.gpus_per_pod, pvc=args.pvc, data_pvc=args.data_pvc)
   return out
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-  p = argparse.ArgumentParser(prog="launch/sweep.py", description=__doc__.split("\n")[0])
-  add_arguments(p)
-  out = run_from_args(p.parse_args(argv))
-  print(json.dumps(out, indent=2))
-  failed = [s for s in out.get("status", []) if s["returncode"] != 0]
-  return 1 if failed else 0

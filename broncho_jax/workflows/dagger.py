@@ -5,7 +5,7 @@ one step late, a bend too few) lead to states the demonstrations never show (ove
 the wrong bronchus), and errors compound. DAgger closes the gap: run the current policy, record every state it
 visits with the expert's label and acceptable set, add that to the training corpus, train again.
 
-  python -m data_pipeline.dagger --run runs/r1 --out data/dagger_r1 --trees 1,2,3,4
+  broncho dagger --run runs/r1 --out data/dagger_r1 --trees 1,2,3,4
   broncho data build --dataset user --source data/dagger_r1 --data-dir data
   # then mix it in: --config.input.mixture='[{"name": "phantoms", ...}, {"name": "dagger", "path": ..., "weight": 1}]'
 
@@ -17,7 +17,6 @@ phantom.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -26,7 +25,7 @@ import numpy as np
 
 from broncho_jax import actions as A
 from broncho_jax.sim import airway_gen, pose as pose_lib
-from data_pipeline import recorded
+from broncho_jax.formats import recorded
 
 
 class DaggerRecorder:
@@ -104,19 +103,6 @@ def collect(run: str, out_root: str, tree_seeds: list[int], *, beta: float = 0.0
           "steps": steps, "beta": beta, "seconds": round(time.time() - t0, 1)}
 
 
-def main(argv=None) -> int:
-  p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  p.add_argument("--run", required=True, help="trained reactive/GNM work directory")
-  p.add_argument("--out", required=True, help="root directory of the recorded episodes (must not hold them yet)")
-  p.add_argument("--trees", default="1,2,3,4", help="phantom-family tree seeds (comma-separated)")
-  p.add_argument("--beta", type=float, default=0.0, help="chance per step of executing the expert's action")
-  p.add_argument("--max-steps", type=int, default=250)
-  p.add_argument("--seed", type=int, default=0)
-  a = p.parse_args(argv)
+def run_from_args(a) -> dict:
   trees = [int(s) for s in a.trees.split(",") if s.strip()]
-  print(json.dumps(collect(a.run, a.out, trees, beta=a.beta, max_steps=a.max_steps, seed=a.seed)))
-  return 0
-
-
-if __name__ == "__main__":
-  sys.exit(main())
+  return collect(a.run, a.out, trees, beta=a.beta, max_steps=a.max_steps, seed=a.seed)

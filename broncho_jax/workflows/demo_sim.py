@@ -18,7 +18,7 @@ import numpy as np
 
 from broncho_jax.sim import airway_gen, appearance as appearance_lib, artifacts, env as env_lib
 from broncho_jax.sim import expert_flights, render, reports
-from broncho_jax.sim.ssim import ssim_batch
+from broncho_jax.metrics.ssim import ssim_batch
 
 
 def _log(msg: str) -> None:

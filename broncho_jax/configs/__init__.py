@@ -4,6 +4,13 @@
 `apply_overrides(config, ["opt.lr=3e-4", "input.mixture=[...]"])` sets dotted keys. Values are parsed as
 JSON when they parse (numbers, booleans, null, lists and dicts: lists go in as JSON, not comma strings),
 otherwise taken as strings; an unknown key is an error, never a silent new field.
+
+A config path is read relative to the working directory when it exists there, else relative to the project
+root (the checkout this package lives in), so `broncho train --config experiments/reactive.py:small` and the
+package's own references to its experiments and launch templates work from any directory.
+
+This package is a rank-0 leaf (docs/architecture.md): it and its modules (`model_configs`, `inputs`,
+`datasets`, `closed_loop`) import only ml_collections, the standard library and other rank-0 leaves.
 """
 from __future__ import annotations
 
@@ -13,6 +20,28 @@ import os
 from typing import Any, Sequence
 
 import ml_collections
+
+
+PROJECT_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def project_path(*parts: str) -> str:
+  """A file of the project checkout (experiments/, launch/, docs/), whatever the working directory is."""
+  return os.path.join(PROJECT_ROOT, *parts)
+
+
+def experiment_spec(name: str, arg: str | None = None) -> str:
+  """The `path[:arg]` of the project's own experiment config `name` (e.g. "reactive.py")."""
+  path = project_path("experiments", name)
+  return f"{path}:{arg}" if arg is not None else path
+
+
+def resolve_path(path: str) -> str:
+  """`path` as given when it exists (or is absolute), else the same relative path under the project root."""
+  if os.path.isabs(path) or os.path.exists(path):
+    return path
+  candidate = project_path(path)
+  return candidate if os.path.exists(candidate) else path
 
 
 def split_spec(spec: str) -> tuple[str, str | None]:
@@ -33,6 +62,7 @@ def parse_config_arg(arg: str | None, defaults: dict[str, str], variant: str = "
 
 
 def load_module(path: str):
+  path = resolve_path(path)
   if not os.path.exists(path):
     raise FileNotFoundError(f"config file {path!r} does not exist")
   name = "broncho_config_" + os.path.splitext(os.path.basename(path))[0]
