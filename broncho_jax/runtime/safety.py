@@ -14,7 +14,9 @@ command would leave the articulation and the insertion depth and refuses anythin
 After the motion, `complete(action, report)` integrates the command, or adopts the robot's own measured
 articulation/insertion when it reports them (the device is the truth: e.g. the simulator relaxes the
 articulation as the shaft follows the tip); a report outside the limits trips the e-stop, because the
-device then disagrees with what was allowed.
+device then disagrees with what was allowed, and so does a non-finite one (NaN compares false with every
+limit: adopted silently it would switch the limits off); `check` refuses and stops on a non-finite state.
+`SafetyLimits` refuses non-finite, reversed or empty limits (ValueError naming the field).
 
 `EStop` latches a stop from any source (key, SIGINT/SIGTERM, watchdog, link loss); `Watchdog` trips it
 when no cycle completes within its timeout (a hung camera, driver or inference must not leave a motor
@@ -23,6 +25,7 @@ running unsupervised).
 from __future__ import annotations
 
 import dataclasses
+import math
 import signal
 import threading
 import time
@@ -45,6 +48,32 @@ class SafetyLimits:
   max_actions: int = 1500
   max_consecutive_contacts: int = 12   # translations the wall blocked in a row: the tip is pushing on tissue
   watchdog_s: float = 15.0
+
+  def __post_init__(self):
+    # A NaN bound or step compares false with everything and so switches its limit off; a reversed range or
+    # one without the start pose (0) refuses every command or trips on the first report.
+    for name in ("bending_range_deg", "insertion_range_mm"):
+      r = getattr(self, name)
+      if not (isinstance(r, (tuple, list)) and len(r) == 2 and all(_is_number(v) for v in r)
+              and math.isfinite(r[0]) and math.isfinite(r[1]) and r[0] < r[1] and r[0] <= 0.0 <= r[1]):
+        raise ValueError(f"SafetyLimits.{name} must be two finite numbers (lower, upper) with lower < upper "
+                         f"and the start pose 0 inside, got {r!r}")
+    for name in ("bend_step_deg", "translation_step_mm", "watchdog_s"):
+      v = getattr(self, name)
+      if not (_is_number(v) and math.isfinite(v) and v > 0):
+        raise ValueError(f"SafetyLimits.{name} must be a finite number > 0, got {v!r}")
+    for name in ("max_actions", "max_consecutive_contacts"):
+      v = getattr(self, name)
+      if not (isinstance(v, (int, np.integer)) and not isinstance(v, (bool, np.bool_)) and v >= 1):
+        raise ValueError(f"SafetyLimits.{name} must be an integer >= 1, got {v!r}")
+
+
+def _is_number(v) -> bool:
+  return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def _finite(bend, depth) -> bool:
+  return bool(np.all(np.isfinite(bend))) and math.isfinite(depth)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,6 +197,11 @@ class SafetyLayer:
       a = A.parse_action(action)
     except ValueError as e:
       return Verdict(False, f"invalid command: {e}")
+    if not _finite(self.bend_deg, self.insertion_mm):
+      # Every comparison below would be false, i.e. every command allowed: the state is unknown, stop.
+      self.estop.trigger(f"safety: articulation {self.bend_deg.tolist()} deg / insertion {self.insertion_mm} mm "
+                         f"is not finite: the robot's state is unknown")
+      return Verdict(False, f"state not finite ({self.estop.reason})")
     if self.estop.triggered:
       return Verdict(False, f"stopped ({self.estop.reason})")
     if self.in_flight is not None:
@@ -214,6 +248,10 @@ class SafetyLayer:
     if self.contacts_in_a_row >= self.limits.max_consecutive_contacts:
       self.estop.trigger(f"safety: {self.contacts_in_a_row} wall contacts in a row (the tip keeps pushing "
                          f"against the airway wall)")
+    if not _finite(bend, depth):   # NaN passes every limit comparison below: it must stop, not slip through
+      self.estop.trigger(f"robot reports articulation {bend.tolist()} deg / insertion {depth} mm: not finite, "
+                         f"the robot's state is unknown")
+      return
     lo, hi = self.limits.bending_range_deg
     dlo, dhi = self.limits.insertion_range_mm
     if np.any(bend < lo - 1e-6) or np.any(bend > hi + 1e-6) or not dlo - 1e-6 <= depth <= dhi + 1e-6:

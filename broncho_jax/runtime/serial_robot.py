@@ -15,6 +15,7 @@ SWITCH is not a motion: it never goes to the device.
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 
@@ -27,7 +28,10 @@ WIRE_NAMES = {a: a.name for a in A.MOTION_ACTIONS}     # FORWARD BACKWARD LEFT R
 
 
 def parse_telemetry(tokens: list[str]) -> dict:
-  """DONE's optional `bend_h=.. bend_v=.. insertion=.. moved=.. contact=0|1` tokens as a safety report."""
+  """DONE's optional `bend_h=.. bend_v=.. insertion=.. moved=.. contact=0|1` tokens as a safety report.
+
+  Non-finite values (nan, inf, an overflowing 1e999) are refused: NaN compares false with every limit, so a
+  safety layer that adopted it would let every later command through."""
   values = {}
   for tok in tokens:
     key, sep, val = tok.partition("=")
@@ -37,6 +41,8 @@ def parse_telemetry(tokens: list[str]) -> dict:
       values[key] = float(val)
     except ValueError:
       raise RobotError(f"telemetry {tok!r} is not key=number") from None
+    if not math.isfinite(values[key]):
+      raise RobotError(f"telemetry {tok!r} is not a finite number: the device's state is unknown")
   report = {}
   if "bend_h" in values and "bend_v" in values:
     report["bend_deg"] = [values["bend_h"], values["bend_v"]]
@@ -132,10 +138,18 @@ class SerialRobot:
         if tokens[0] == "ERR":
           return self._refused(a, seq, tokens, t0)
         self._check(tokens, "DONE", seq)
+        report = self._telemetry(tokens[2:])
       except LinkLost:
         self.stop(f"link lost during {WIRE_NAMES[a]} (seq {seq})")
         raise
-      return Ack(a, True, "", parse_telemetry(tokens[2:]), seq, time.monotonic() - t0)
+      return Ack(a, True, "", report, seq, time.monotonic() - t0)
+
+  def _telemetry(self, tokens: list[str]) -> dict:
+    try:
+      return parse_telemetry(tokens)
+    except RobotError as e:   # the motion happened but where the device is now is unknown: stop it
+      self.stop(f"bad telemetry: {e}")
+      raise RobotError(f"{self.port}: {e}") from None
 
   def _check(self, tokens: list[str], kind: str, seq: int) -> None:
     if tokens[0] != kind or len(tokens) < 2 or tokens[1] != str(seq):

@@ -73,6 +73,40 @@ def test_a_report_outside_the_limits_trips_the_estop():
   assert not s.check(A.Action.FORWARD).ok
 
 
+@pytest.mark.parametrize("report", [{"bend_deg": [float("nan"), float("nan")]}, {"bend_deg": [0.0, float("inf")]},
+                                    {"insertion_mm": float("nan")}, {"moved_mm": float("nan")}])
+def test_a_non_finite_report_trips_the_estop(report):
+  """NaN compares false with every limit: adopted silently, it would switch the limits off for good."""
+  s = SafetyLayer(LIMITS)
+  assert s.begin(A.Action.FORWARD).ok
+  s.complete(A.Action.FORWARD, report)
+  assert s.estop.triggered and "not finite" in s.estop.reason
+  assert not s.check(A.Action.LEFT).ok
+
+
+def test_check_refuses_a_non_finite_state():
+  s = SafetyLayer(LIMITS)
+  s.bend_deg[0] = np.nan         # however it got there
+  verdict = s.check(A.Action.LEFT)
+  assert not verdict.ok and "not finite" in verdict.reason and s.estop.triggered
+  s = SafetyLayer(LIMITS)
+  s.insertion_mm = float("inf")
+  assert not s.check(A.Action.FORWARD).ok and s.estop.triggered
+
+
+@pytest.mark.parametrize("field,value", [
+    ("bending_range_deg", (float("nan"), 130.0)), ("bending_range_deg", (130.0, -210.0)),
+    ("bending_range_deg", (10.0, 130.0)), ("bending_range_deg", (-210.0,)),
+    ("bend_step_deg", 0.0), ("bend_step_deg", -9.0), ("bend_step_deg", float("nan")),
+    ("translation_step_mm", float("inf")), ("translation_step_mm", 0.0),
+    ("insertion_range_mm", (0.0, float("nan"))), ("insertion_range_mm", (40.0, 40.0)),
+    ("max_actions", 0), ("max_actions", 2.5), ("max_actions", True), ("max_consecutive_contacts", 0),
+    ("watchdog_s", 0.0), ("watchdog_s", float("nan"))])
+def test_limits_are_validated(field, value):
+  with pytest.raises(ValueError, match=rf"SafetyLimits\.{field}"):
+    SafetyLimits(**{field: value})
+
+
 def test_repeated_wall_contacts_trip_the_estop():
   s = SafetyLayer(SafetyLimits(max_consecutive_contacts=4))
   for contact in [True, True, True, False, True, True, True]:     # the free move resets the count

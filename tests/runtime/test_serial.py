@@ -10,7 +10,7 @@ import pytest
 from broncho_jax import actions as A
 from broncho_jax.runtime.loop import ControlLoop, FakeClock
 from broncho_jax.runtime.robots import LinkLost, RobotError
-from broncho_jax.runtime.serial_robot import SerialRobot
+from broncho_jax.runtime.serial_robot import SerialRobot, parse_telemetry
 from tests.runtime.conftest import varied_frames
 from tests.runtime.fakes import ListCamera, ScriptedPolicy
 
@@ -20,7 +20,9 @@ class FakeDevice(threading.Thread):
 
   `script` maps the n-th CMD (0-based) to a behaviour: "ok" (ACK + DONE with telemetry), "err" (ERR LIMIT),
   "silent" (no answer), "ack_only" (ACK, never DONE), "wrong_seq" (ACK with another number), "fault"
-  (unsolicited FAULT). Every received line is kept in `received`.
+  (unsolicited FAULT), "nan" (ACK, moves, DONE with bend_h=nan bend_v=nan), "ack_err" (ACK, moves, then ERR
+  without telemetry), "ack_err_state" (ACK, moves, then ERR with its state). Every received line is kept in
+  `received`; `bend` is where the device really is.
   """
 
   def __init__(self, script=(), hello="HELLO broncho-serial 1 fake-arm", pong=True):
@@ -66,12 +68,19 @@ class FakeDevice(threading.Thread):
     elif tok[0] == "CMD":
       seq, behaviour = tok[1], (self.script[self.commands] if self.commands < len(self.script) else "ok")
       self.commands += 1
-      if behaviour == "ok":
+      if behaviour in ("ok", "nan", "ack_err", "ack_err_state"):
         self._send("# moving")                      # log lines are ignored by the host
         self._send(f"ACK {seq}")
         if tok[2] in ("LEFT", "RIGHT"):
           self.bend[0] += 9.0 if tok[2] == "RIGHT" else -9.0
-        self._send(f"DONE {seq} bend_h={self.bend[0]} bend_v={self.bend[1]} insertion=2.0")
+        if behaviour == "ok":
+          self._send(f"DONE {seq} bend_h={self.bend[0]} bend_v={self.bend[1]} insertion=2.0")
+        elif behaviour == "nan":
+          self._send(f"DONE {seq} bend_h=nan bend_v=nan")
+        elif behaviour == "ack_err":
+          self._send(f"ERR {seq} STALL servo 2")
+        else:
+          self._send(f"ERR {seq} STALL servo 2 bend_h={self.bend[0]} bend_v={self.bend[1]}")
       elif behaviour == "err":
         self._send(f"ERR {seq} LIMIT bending range")
       elif behaviour == "ack_only":
@@ -168,3 +177,23 @@ def test_loop_over_serial_stops_and_reports_on_link_loss(device):
   assert summary["actions"] == 2 and summary["stop_reason"].startswith("link lost")
   time.sleep(0.05)
   assert "STOP" in device.received and sum(r.startswith("CMD") for r in device.received) == 3
+
+
+@pytest.mark.parametrize("value", ["nan", "NaN", "inf", "-inf", "1e999"])
+def test_non_finite_telemetry_is_refused(value):
+  with pytest.raises(RobotError, match=rf"bend_h={value}.* not a finite number"):
+    parse_telemetry([f"bend_h={value}", "bend_v=0.0"])
+  assert parse_telemetry(["bend_h=-9.0", "bend_v=0", "contact=1"]) == {"bend_deg": [-9.0, 0.0], "contact": True}
+
+
+@pytest.mark.parametrize("device", [{"script": ["nan"] * 40}], indirect=True)
+def test_nan_telemetry_stops_the_run_instead_of_switching_the_limits_off(device):
+  """Every comparison with NaN is false: a NaN articulation adopted by the safety layer would let every bend
+  through (40 of 40 LEFT accepted, the device at -360 deg, limit -210)."""
+  clock = FakeClock()
+  loop = ControlLoop(ScriptedPolicy([A.Action.LEFT]), _robot(device), ListCamera(varied_frames(45, 2), clock),
+                     varied_frames(2, 3), clock=clock, dwell_s=0.0, max_refusals=50, status=False)
+  summary = loop.run()
+  time.sleep(0.05)
+  assert sum(r.startswith("CMD") for r in device.received) == 1 and device.bend[0] == -9.0
+  assert "STOP" in device.received and "not a finite number" in summary["stop_reason"]
