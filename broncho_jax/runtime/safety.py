@@ -227,16 +227,21 @@ class SafetyLayer:
     return verdict
 
   def complete(self, action, report: dict | None = None, executed: bool = True) -> None:
-    """The command finished (`executed` False: the robot refused it, nothing moved)."""
+    """The command finished (`executed` False: the robot refused it; it is not counted, and nothing moved
+    unless the report says where the robot is: a device that failed part-way (ERR after ACK) reports its
+    state, which is adopted and checked like any other)."""
     a = A.parse_action(action)
     if self.in_flight != a:
       raise RuntimeError(f"complete({a.name.lower()}) but {self.in_flight} is in flight")
     self.in_flight = None
-    if not executed:
-      return
-    self.actions += 1
-    bend, depth = self.predict(a)
     report = report or {}
+    if executed:
+      self.actions += 1
+      bend, depth = self.predict(a)
+    elif {"bend_deg", "insertion_mm", "moved_mm"} & set(report):
+      bend, depth = self.bend_deg.copy(), self.insertion_mm
+    else:
+      return
     if "bend_deg" in report:
       bend = np.asarray(report["bend_deg"], np.float64).reshape(2)
     if a in A.TRANSLATION_ACTIONS and "moved_mm" in report:   # the wall may have blocked part of the step
@@ -244,7 +249,8 @@ class SafetyLayer:
     if "insertion_mm" in report:
       depth = float(report["insertion_mm"])
     self.bend_deg, self.insertion_mm = bend, depth
-    self.contacts_in_a_row = self.contacts_in_a_row + 1 if report.get("contact", False) else 0
+    if executed:
+      self.contacts_in_a_row = self.contacts_in_a_row + 1 if report.get("contact", False) else 0
     if self.contacts_in_a_row >= self.limits.max_consecutive_contacts:
       self.estop.trigger(f"safety: {self.contacts_in_a_row} wall contacts in a row (the tip keeps pushing "
                          f"against the airway wall)")

@@ -4,6 +4,8 @@ Host and device exchange ASCII lines ending in "\\n". One command is in flight a
   host  CMD <seq> <ACTION>        device  ACK <seq>            (accepted, motion starting)
                                   device  DONE <seq> [k=v ...] (motion finished; optional telemetry)
                                or device  ERR <seq> <reason>   (refused or failed; nothing (more) moves)
+                                  (an ERR after ACK must carry the state the motion changed, bend_h= bend_v=
+                                  or insertion=/moved=: the host adopts it; without it the host stops)
   host  PING <n>                  device  PONG <n>             (heartbeat, during the dwell window)
   host  STOP                      device  STOPPED              (e-stop: motors halt, device latches)
   host  HELLO                     device  HELLO broncho-serial <version>
@@ -136,7 +138,7 @@ class SerialRobot:
         self._check(tokens, "ACK", seq)
         tokens = self._expect(t0 + self.motion_timeout_s, f"DONE {seq}")
         if tokens[0] == "ERR":
-          return self._refused(a, seq, tokens, t0)
+          return self._refused(a, seq, tokens, t0, after_ack=True)
         self._check(tokens, "DONE", seq)
         report = self._telemetry(tokens[2:])
       except LinkLost:
@@ -156,13 +158,24 @@ class SerialRobot:
       self.stop(f"protocol error: expected {kind} {seq}, got {' '.join(tokens)!r}")
       raise RobotError(f"{self.port}: expected '{kind} {seq}', got {' '.join(tokens)!r}")
 
-  def _refused(self, a, seq: int, tokens: list[str], t0: float) -> Ack:
+  def _refused(self, a, seq: int, tokens: list[str], t0: float, after_ack: bool = False) -> Ack:
     if len(tokens) < 2 or tokens[1] != str(seq):
       self._check(tokens, "ERR", seq)
     reason = " ".join(tokens[2:]) or "unspecified"
     if reason.split()[0] == "STOPPED":
       self.stopped = "device is stopped"
-    return Ack(a, False, f"device refused: {reason}", {}, seq, time.monotonic() - t0)
+    report = {}
+    if after_ack:
+      # ACKed: the motion started, so part of it may have happened. Without the device's state the host's
+      # articulation would drift from the device's (the safety layer never counts a refused command).
+      report = self._telemetry(tokens[2:])
+      needed = ("bend_deg",) if a in A.BEND_ACTIONS else ("insertion_mm", "moved_mm")
+      if not any(k in report for k in needed):
+        what = "bend_h= bend_v=" if a in A.BEND_ACTIONS else "insertion= or moved="
+        self.stop(f"ERR after ACK without the device's state ({WIRE_NAMES[a]}, seq {seq})")
+        raise RobotError(f"{self.port}: ERR after ACK for {WIRE_NAMES[a]} (seq {seq}: {reason}) without {what}: "
+                         f"the device may have moved and its state is unknown")
+    return Ack(a, False, f"device refused: {reason}", report, seq, time.monotonic() - t0)
 
   def heartbeat(self) -> None:
     with self._lock:

@@ -84,6 +84,23 @@ def test_a_non_finite_report_trips_the_estop(report):
   assert not s.check(A.Action.LEFT).ok
 
 
+def test_a_refused_command_that_reports_the_state_is_adopted_not_counted():
+  """A device that failed after it started moving (ERR after ACK) reports where it is: the layer adopts it."""
+  s = SafetyLayer(LIMITS)
+  assert s.begin(A.Action.LEFT).ok
+  s.complete(A.Action.LEFT, {"bend_deg": [-4.5, 0.0]}, executed=False)
+  assert s.bend_deg.tolist() == [-4.5, 0.0] and s.actions == 0 and s.in_flight is None
+  assert s.begin(A.Action.FORWARD).ok
+  s.complete(A.Action.FORWARD, {"moved_mm": 0.5}, executed=False)
+  assert s.insertion_mm == 0.5 and s.actions == 0
+  assert s.begin(A.Action.RIGHT).ok
+  s.complete(A.Action.RIGHT, {}, executed=False)               # refused before any motion: nothing changes
+  assert s.bend_deg.tolist() == [-4.5, 0.0] and not s.estop.triggered
+  assert s.begin(A.Action.LEFT).ok
+  s.complete(A.Action.LEFT, {"bend_deg": [-300.0, 0.0]}, executed=False)
+  assert s.estop.triggered and "outside the limits" in s.estop.reason
+
+
 def test_check_refuses_a_non_finite_state():
   s = SafetyLayer(LIMITS)
   s.bend_deg[0] = np.nan         # however it got there

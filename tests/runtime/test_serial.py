@@ -10,6 +10,7 @@ import pytest
 from broncho_jax import actions as A
 from broncho_jax.runtime.loop import ControlLoop, FakeClock
 from broncho_jax.runtime.robots import LinkLost, RobotError
+from broncho_jax.runtime.safety import SafetyLayer
 from broncho_jax.runtime.serial_robot import SerialRobot, parse_telemetry
 from tests.runtime.conftest import varied_frames
 from tests.runtime.fakes import ListCamera, ScriptedPolicy
@@ -197,3 +198,48 @@ def test_nan_telemetry_stops_the_run_instead_of_switching_the_limits_off(device)
   time.sleep(0.05)
   assert sum(r.startswith("CMD") for r in device.received) == 1 and device.bend[0] == -9.0
   assert "STOP" in device.received and "not a finite number" in summary["stop_reason"]
+
+
+@pytest.mark.parametrize("device", [{"script": ["ack_err"]}], indirect=True)
+def test_err_after_ack_without_the_state_stops_the_robot(device):
+  """The device acknowledged, so it may have moved before it failed: without its reported state the host's
+  articulation would drift from the device's."""
+  robot = _robot(device)
+  with pytest.raises(RobotError, match="ERR after ACK"):
+    robot.execute(A.Action.LEFT)
+  time.sleep(0.05)
+  assert robot.stopped and device.received[-1] == "STOP"
+  assert not robot.execute(A.Action.LEFT).ok and device.received.count("STOP") == 1
+
+
+@pytest.mark.parametrize("device", [{"script": ["ack_err_state", "err"]}], indirect=True)
+def test_err_after_ack_carries_the_state_and_err_before_ack_does_not(device):
+  robot = _robot(device)
+  ack = robot.execute(A.Action.LEFT)
+  assert not ack.ok and "STALL servo 2" in ack.detail and ack.report == {"bend_deg": [-9.0, 0.0]}
+  ack = robot.execute(A.Action.LEFT)           # refused before any motion: nothing to report
+  assert not ack.ok and ack.report == {} and not robot.stopped
+
+
+@pytest.mark.parametrize("device", [{"script": ["ack_err_state"] * 40}], indirect=True)
+def test_motion_before_an_err_is_counted_and_the_limits_hold(device):
+  """ACK, motion, ERR: the loop must adopt where the device is (it was -405 deg while the host believed it
+  was inside the limits)."""
+  clock = FakeClock()
+  safety = SafetyLayer()
+  loop = ControlLoop(ScriptedPolicy([A.Action.LEFT]), _robot(device), ListCamera(varied_frames(45, 2), clock),
+                     varied_frames(2, 3), clock=clock, dwell_s=0.0, max_refusals=30, safety=safety, status=False)
+  summary = loop.run()
+  assert device.bend[0] == -207.0 and safety.bend_deg[0] == -207.0     # 23 bends; the 24th refused by the host
+  assert sum(r.startswith("CMD") for r in device.received) == 23 and summary["stop_reason"].startswith("safety")
+
+
+@pytest.mark.parametrize("device", [{"script": ["ack_err"] * 40}], indirect=True)
+def test_loop_stops_on_an_err_after_ack_without_the_state(device):
+  clock = FakeClock()
+  loop = ControlLoop(ScriptedPolicy([A.Action.LEFT]), _robot(device), ListCamera(varied_frames(45, 2), clock),
+                     varied_frames(2, 3), clock=clock, dwell_s=0.0, max_refusals=30, status=False)
+  summary = loop.run()
+  time.sleep(0.05)
+  assert sum(r.startswith("CMD") for r in device.received) == 1 and "STOP" in device.received
+  assert summary["stop_reason"].startswith("robot error") and "ERR after ACK" in summary["stop_reason"]
