@@ -137,7 +137,7 @@ def _cmd_run(args) -> int:
   summary = run.run_bundle(args.bundle, args.robot, args.camera, args.target, args.dwell, args.json, args.max_steps,
                            strategic=args.strategic, status=not args.no_status,
                            allow_jax_mismatch=args.allow_jax_mismatch, domain=args.domain, stream=_OUT, **hw)
-  return 0 if summary.get("stop_reason") is not None or summary.get("reached") is not None else 1
+  return 1 if summary.get("aborted") else 0     # an error cut the run short (run_bundle printed the reason)
 
 
 def _cmd_sweep(args) -> int:

@@ -13,6 +13,9 @@ recent frames, the route's arrow view and generations) and its decision is execu
 None is the paper's "no action": nothing moves this cycle (a rejected preop prior, an LLM query running)
 and the loop looks again after `strategic_hold_s`. Whatever decides, the safety layer has the last word,
 and a frame that fails the checks is held (no inference, no motion) and logged.
+An exception inside the loop (a camera that raises, a plug-in that returns no Decision or no action, a driver
+error) triggers the e-stop (STOP sent, latched) and ends the run as aborted: the summary's `aborted` is true,
+`stop_reason` is "error: <type>: <message>", and the recording is closed as aborted.
 
 Timing: `clock.now()/sleep()` pace the loop (a `FakeClock` runs simulated time without sleeping);
 latencies are measured with `time.perf_counter` whatever the clock.
@@ -23,6 +26,7 @@ import collections
 import dataclasses
 import sys
 import time
+import traceback
 from typing import Any
 
 import numpy as np
@@ -174,6 +178,9 @@ class ControlLoop:
                           subgoal_generation=self.subgoal_generations[j] if self.subgoal_generations else 0,
                           terminal_generation=self.terminal_generation)
     d = self.strategic.step(ctx)
+    if not hasattr(d, "action"):   # read as "no action", a plug-in bug would hold the run silently for minutes
+      raise TypeError(f"strategic agent {type(self.strategic).__name__}.step returned {d!r}, not a Decision "
+                      f"(action | None, source, info)")
     info = dict(getattr(d, "info", {}) or {})
     source = str(getattr(d, "source", "strategic"))
     action = getattr(d, "action", None)
@@ -194,6 +201,7 @@ class ControlLoop:
     sources: dict[str, int] = {}
     infer_s, cycle_s = [], []
     watchdog = Watchdog(self.estop, self.watchdog_s).start()
+    aborted = False
     try:
       while True:
         if self.estop.triggered:
@@ -305,6 +313,20 @@ class ControlLoop:
         if not self._dwell_or_stop(sent_at, watchdog):
           stop_reason = self.estop.reason
           break
+    except Exception as e:  # noqa: BLE001 -- whatever failed (camera, plug-in, driver), the robot must stop
+      # Left to propagate, nothing would send STOP (the device would be left to its own watchdog, unlatched)
+      # and the recording would stay open: stop and latch first, then end the run as aborted with the reason.
+      aborted, stop_reason = True, f"error: {type(e).__name__}: {e}"
+      self.estop.trigger(stop_reason)
+      if self.safety.in_flight is not None:    # the driver raised mid-command; the latched e-stop covers it
+        self.safety.complete(self.safety.in_flight, executed=False)
+      try:
+        self._log("aborted", reason=stop_reason, traceback=traceback.format_exc())
+      except Exception:  # noqa: BLE001 -- the recorder may be what failed; the summary still reports it
+        pass
+    except BaseException as e:   # KeyboardInterrupt, SystemExit: not ours to swallow, but the robot stops first
+      self.estop.trigger(f"aborted: {type(e).__name__}")
+      raise
     finally:
       watchdog.close()
       self.status.done()
@@ -312,14 +334,14 @@ class ControlLoop:
     summary = {"reached": reached, "actions": int(self.safety.actions), "max_generation": int(max_gen),
                "episode_dir": None, "finished": finished, "stop_reason": stop_reason, "cycles": cycles,
                "subgoal_index": min(j, len(self.goals) - 1), "num_subgoals": len(self.goals), "holds": holds,
-               "refusals": refusals, "no_action_cycles": strategic_holds, "sources": sources,
+               "refusals": refusals, "no_action_cycles": strategic_holds, "sources": sources, "aborted": aborted,
                "duration_s": round(self.clock.now() - start, 3),       # on the loop's clock (simulated or real)
                "wall_s": round(time.perf_counter() - wall_start, 3),
                "latency_ms": {"infer_p50": percentile_ms(infer_s, 50), "infer_p95": percentile_ms(infer_s, 95),
                               "cycle_p50": percentile_ms(cycle_s, 50), "cycle_p95": percentile_ms(cycle_s, 95)}}
     if self.recorder is not None:
       self._log("stop", reason=stop_reason)
-      summary["episode_dir"] = self.recorder.close(summary)
+      summary["episode_dir"] = self.recorder.close(summary, aborted=stop_reason if aborted else None)
     return summary
 
   def _log(self, kind: str, **fields) -> None:

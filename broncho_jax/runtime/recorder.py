@@ -8,7 +8,8 @@ autonomous or teleoperated -- is training data as it stands: `broncho data build
   {"type": "hold", "reason": "blank", "detail": "...", "time_s": 1.2}       frames held, never acted on
   {"type": "refused", "action": "left", "reason": "...", ...}               safety or device refusals
   {"type": "stop", "reason": "..."}                                         why the session ended
-and the run summary lands in `episode.json`'s `extra.summary` when the episode is closed.
+and the run summary lands in `episode.json`'s `extra.summary` when the episode is closed; a session that
+an error cut short is closed all the same, with the reason in `extra.aborted`.
 A session that ended before its first executed step has no step to record: its directory keeps only
 `runtime.jsonl` and stays incomplete (no episode.json), which the dataset reader refuses or skips.
 """
@@ -87,12 +88,17 @@ class Recorder:
   def event(self, kind: str, **fields) -> None:
     self._write({"type": kind, **fields})
 
-  def close(self, summary: dict | None = None) -> str | None:
-    """Completes the episode; returns its directory, or None when no step was recorded (left incomplete)."""
+  def close(self, summary: dict | None = None, aborted: str | None = None) -> str | None:
+    """Completes the episode; returns its directory, or None when no step was recorded (left incomplete).
+
+    `aborted`: why the session was cut short by an error; kept in `extra.aborted`, so the steps that were
+    executed stay readable while the dataset's builder can tell the episode ended abnormally."""
     if self._log.closed:
       return self.path if self.writer.num_steps else None
     if summary is not None:
       self.event("summary", **summary)
+    if aborted is not None:
+      self.writer.meta["extra"] = {**self.writer.meta.get("extra", {}), "aborted": str(aborted)}
     self._log.close()
     if self.writer.num_steps == 0:
       # No step: nothing the dataset could read. Leaving the writer as an exception would (documented in

@@ -8,6 +8,8 @@ gives the subgoal views as images (a user's CT-derived plan; sorted file names g
 `strategic`: None (the reactive agent alone), "preop" (the strategic agent with the route's preop priors),
 or any object with `step(ctx) -> Decision` (e.g. an `agents.StrategicAgent` with LLM guidance and a critic).
 Every run is recorded under `record_dir` (docs/recorded_format.md); the summary's `episode_dir` names it.
+An error inside the loop stops the robot and ends the run as aborted (summary `aborted`, `stop_reason`
+"error: ..."): `broncho run` then exits with status 1.
 """
 from __future__ import annotations
 
@@ -167,6 +169,9 @@ def run_bundle(bundle_dir: str, robot: str = "sim", camera: str = "sim", target:
     print(f"{'reached' if summary['reached'] else 'not reached'} {target}: {summary['actions']} actions, "
           f"max generation {summary['max_generation']}, stop: {summary['stop_reason']}; "
           f"infer p50 {summary['latency_ms']['infer_p50']} ms; episode {summary['episode_dir']}", file=stream)
+  if summary.get("aborted"):    # the CLI exits non-zero on it; the reason goes where an operator looks
+    print(f"broncho run: aborted: {summary['stop_reason']} (robot stopped, recording {summary['episode_dir']})",
+          file=sys.stderr)
   return summary
 
 

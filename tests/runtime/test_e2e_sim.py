@@ -91,3 +91,43 @@ def test_keyboard_teleop_records_a_demonstration(tmp_path):
   ep = recorded.read_episode(summary["episode_dir"])
   assert ep["action"].tolist() == [0, 0, 3, 4, 6, 0] and ep["source"] == "teleop" and ep["target"] == "RB2"
   assert ep["subgoal_index"].tolist() == [0, 0, 0, 0, 0, 1]
+
+
+def test_broncho_run_stops_the_robot_and_exits_non_zero_when_the_loop_raises(mem_bundle, tmp_path, monkeypatch,
+                                                                             capsys):
+  """`broncho run` with a camera that fails mid-flight: STOP (latched), the recording closed as aborted, and a
+  non-zero exit status with the reason."""
+  from broncho_jax import cli
+  from broncho_jax.runtime import run
+
+  class FailingCamera:
+    def __init__(self, camera):
+      self.camera, self.reads = camera, 0
+
+    def read(self):
+      self.reads += 1
+      if self.reads == 3:
+        raise RuntimeError("camera driver: device reset")
+      return self.camera.read()
+
+    def close(self):
+      self.camera.close()
+
+  made, real = {}, run.make_hardware
+
+  def hardware(*args, **kw):
+    bot, cam, world = real(*args, **kw)
+    made["robot"] = bot
+    return bot, FailingCamera(cam), world
+
+  monkeypatch.setattr(run, "make_hardware", hardware)
+  rc = cli.main(["run", "--bundle", mem_bundle, "--dwell", "0", "--max-steps", "5", "--record-dir",
+                 str(tmp_path / "rec"), "--json", "--no-status"])
+  out, err = capsys.readouterr()
+  summary = json.loads(out.strip().splitlines()[-1])
+  assert rc != 0 and summary["aborted"] and summary["actions"] == 2
+  assert summary["stop_reason"] == "error: RuntimeError: camera driver: device reset"
+  assert f"aborted: {summary['stop_reason']}" in err
+  assert made["robot"].stopped == summary["stop_reason"]          # the e-stop reached the robot
+  meta = recorded.read_metadata(summary["episode_dir"])
+  assert meta["num_steps"] == 2 and meta["extra"]["aborted"] == summary["stop_reason"]

@@ -1,7 +1,9 @@
 """The control loop: dwell window, subgoal switching, strategic decisions, safety refusals, stops."""
+import json
 import time
 
 import numpy as np
+import pytest
 
 from broncho_jax import actions as A
 from broncho_jax.runtime.loop import ControlLoop, Decision, FakeClock
@@ -156,3 +158,70 @@ def test_the_estop_key_stops_an_autonomous_run():
     summary = loop.run()
   assert summary["stop_reason"] == "e-stop: key" and robot.stops == ["e-stop: key"]
   assert 0 < summary["actions"] < 1000
+
+
+class _RaisingCamera(ListCamera):
+  """A driver that fails mid-run (USB reset, decoder error): the 3rd read raises."""
+
+  def read(self):
+    if self.reads == 2:
+      raise RuntimeError("camera driver: device reset")
+    return super().read()
+
+
+def _assert_aborted(summary, robot, loop, why):
+  assert summary["aborted"] and why in summary["stop_reason"] and summary["stop_reason"].startswith("error:")
+  assert robot.stops == [summary["stop_reason"]]             # STOP went out, once, from the latched e-stop
+  assert loop.estop.triggered and loop.estop.reason == summary["stop_reason"]
+  assert loop.safety.in_flight is None and not loop.safety.check(F).ok
+
+
+def test_an_exception_in_the_loop_stops_the_robot_and_closes_the_recording_as_aborted(tmp_path):
+  clock = FakeClock()
+  robot = LogRobot(clock)
+  rec = Recorder(str(tmp_path), "ep", domain="phantom")
+  loop = ControlLoop(ScriptedPolicy([F]), robot, _RaisingCamera(varied_frames(5, 1), clock), GOALS, clock=clock,
+                     dwell_s=0.0, recorder=rec, status=False)
+  summary = loop.run()
+  _assert_aborted(summary, robot, loop, "RuntimeError: camera driver: device reset")
+  assert len(robot.executed) == 2 and summary["actions"] == 2
+  meta = recorded.read_metadata(summary["episode_dir"])        # complete (episode.json), marked aborted
+  assert meta["num_steps"] == 2 and meta["extra"]["aborted"] == summary["stop_reason"]
+  assert meta["extra"]["summary"]["aborted"] is True
+  with open(tmp_path / "ep" / "runtime.jsonl") as f:
+    kinds = [json.loads(line)["type"] for line in f]
+  assert kinds[-3:] == ["aborted", "stop", "summary"]
+
+
+class _BadStrategic:
+  def __init__(self, decision):
+    self.decision, self.calls = decision, 0
+
+  def step(self, ctx):
+    self.calls += 1
+    return Decision(F, "reactive") if self.calls == 1 else self.decision
+
+
+@pytest.mark.parametrize("decision,why", [(Decision("sideways"), "unknown action name 'sideways'"),
+                                          (Decision(3.5), "unknown action 3.5"),
+                                          ("left", "not a Decision"), (None, "not a Decision")])
+def test_a_strategic_plugin_that_returns_a_non_action_stops_the_robot(decision, why):
+  """A bare value (or None) is not a Decision either: read as "no action" it would hold the run for minutes."""
+  loop, _, _, robot = _loop([F] * 5, strategic=_BadStrategic(decision), dwell_s=0.0)
+  summary = loop.run()
+  _assert_aborted(summary, robot, loop, why)
+  assert len(robot.executed) == 1
+
+
+def test_a_driver_error_mid_command_stops_the_robot():
+  class BrokenRobot(LogRobot):
+    def execute(self, action):
+      if len(self.executed) == 1:
+        raise OSError("ioctl failed")
+      return super().execute(action)
+
+  clock = FakeClock()
+  robot = BrokenRobot(clock)
+  loop, _, _, _ = _loop([F] * 5, clock=clock, robot=robot, dwell_s=0.0)
+  summary = loop.run()
+  _assert_aborted(summary, robot, loop, "OSError: ioctl failed")
