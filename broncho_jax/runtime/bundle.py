@@ -15,7 +15,7 @@ older than the exporting jax is refused (unless `allow_jax_mismatch=True`, at yo
 accepted with a warning in `Bundle.warnings`; and each function's calling-convention version must be in the
 range this jax supports, whatever the version numbers say.
 
-Only numpy, jax and the standard library are imported here.
+Only numpy, jax, the standard library and broncho_jax.actions (numpy only) are imported here.
 """
 from __future__ import annotations
 
@@ -29,6 +29,8 @@ from typing import Any
 import jax
 import jax.export
 import numpy as np
+
+from broncho_jax import actions as A
 
 BUNDLE_FORMAT = "broncho-bundle"
 BUNDLE_FORMAT_VERSION = 1
@@ -134,6 +136,16 @@ def read_manifest(bundle_dir: str) -> dict:
   if manifest["policy"] not in manifest["functions"]:
     raise BundleError(f"{path}: policy function {manifest['policy']!r} is not in 'functions'")
   return manifest
+
+
+def check_manifest_fields(bundle_dir: str, manifest: dict) -> None:
+  """What the types alone do not catch, checked before anything is loaded."""
+  path = os.path.join(bundle_dir, MANIFEST_FILE)
+  # The logits are indexed by the action enum: names in another order (or other names) of the same count
+  # would fly the wrong motions (LEFT and RIGHT swapped: the mirrored path).
+  if manifest["actions"] != A.action_names():
+    raise BundleError(f"{path}: 'actions' {manifest['actions']} is not this runtime's action enum "
+                      f"{A.action_names()} (broncho_jax/actions.py), in that order")
 
 
 def verify_files(bundle_dir: str, manifest: dict) -> None:
@@ -303,6 +315,7 @@ def load_function(bundle_dir: str, name: str, entry: dict) -> ExportedFunction:
 def load_bundle(bundle_dir: str, allow_jax_mismatch: bool = False) -> Bundle:
   """Verifies a bundle directory (see the module docstring) and loads its functions."""
   manifest = read_manifest(bundle_dir)
+  check_manifest_fields(bundle_dir, manifest)
   verify_files(bundle_dir, manifest)
   warnings = check_compatibility(manifest, allow_jax_mismatch)
   functions = {name: load_function(bundle_dir, name, entry) for name, entry in manifest["functions"].items()}

@@ -146,3 +146,16 @@ def test_declared_shapes_must_match_the_function(copy):
                             m.update(image_shape=[128, 128, 3])))
   with pytest.raises(B.BundleError, match=r"image_shape \[128, 128, 3\] but the policy takes uint8\[1, 64, 85, 3\]"):
     B.load_bundle(copy)
+
+
+NAMES = ["forward", "backward", "left", "right", "up", "down", "switch"]
+
+
+@pytest.mark.parametrize("actions", [NAMES[::-1], ["forward", "backward", "right", "left", "up", "down", "switch"],
+                                     ["forward", "backward", "left", "right", "up", "down", "hover"],
+                                     [n.capitalize() for n in NAMES]])
+def test_actions_must_be_the_action_enum_in_order(copy, actions):
+  """Only the count used to be checked: a manifest with LEFT and RIGHT swapped would fly the mirrored motion."""
+  _rewrite(copy, lambda m: m.update(actions=actions))
+  with pytest.raises(B.BundleError, match=r"manifest\.json: 'actions' .*\(broncho_jax/actions\.py\)"):
+    B.load_bundle(copy)

@@ -43,6 +43,19 @@ def test_good_frames_pass_and_stale_ones_do_not():
   assert FrameChecker(FrameCheckConfig(max_age_s=None)).check(GOOD[1], 0.0, now=1e9) is None
 
 
+@pytest.mark.parametrize("stamp", [float("nan"), float("inf"), float("-inf")])
+def test_a_non_finite_timestamp_is_refused(stamp):
+  """NaN compares false with everything: it passed both the ordering and the age check, and once kept as the
+  last timestamp it switched the ordering check off for the frames after it."""
+  c = FrameChecker()
+  t = time.monotonic()
+  assert c.check(GOOD[0], t, now=t) is None
+  problem = c.check(GOOD[1], stamp, now=t)
+  assert problem is not None and problem.reason == "stale" and "timestamp" in problem.detail
+  assert c.check(GOOD[2], t - 0.5, now=t).reason == "stale"     # the ordering check still works after it
+  assert c.check(GOOD[3], t + 0.1, now=t + 0.1) is None
+
+
 def test_loop_holds_on_bad_frames_and_acts_only_on_good_ones():
   bad = [b for frames in _bad_frames().values() for b in frames]
   # good, bad..., good, the same good frame again (stale), good
