@@ -24,6 +24,8 @@ import hashlib
 import json
 import os
 import re
+import zipfile
+import zlib
 from typing import Any
 
 import jax
@@ -39,6 +41,9 @@ INITIAL_STATE_FILE = "initial_state.npz"
 POLICY_FUNCTION = "policy_step"
 POLICY_ARGS = ("state", "frame", "goal", "goal_changed")      # after the weights dict
 POLICY_OUTPUTS = ("logits", "topk", "state")
+CRITIC_ARGS = ("history_frames", "candidates", "target_view")   # after the weights (agents/critic.py's names)
+CRITIC_OUTPUTS = ("scores", "best")
+MAX_CONTEXT_SIZE = 32      # frames of history: the paper's models use 1..5; anything near this is a broken manifest
 
 _REQUIRED = {"format": str, "format_version": int, "jax_version": str, "jaxlib_version": str, "task": str,
              "kind": str, "actions": list, "image_shape": list, "context_size": int, "top_k": int,
@@ -146,6 +151,14 @@ def check_manifest_fields(bundle_dir: str, manifest: dict) -> None:
   if manifest["actions"] != A.action_names():
     raise BundleError(f"{path}: 'actions' {manifest['actions']} is not this runtime's action enum "
                       f"{A.action_names()} (broncho_jax/actions.py), in that order")
+  # The compatibility policy compares version numbers: without one it cannot be applied at all.
+  if not re.match(r"\d+\.\d+", manifest["jax_version"]):
+    raise BundleError(f"{path}: 'jax_version' {manifest['jax_version']!r} is not a version (e.g. \"0.4.30\"): "
+                      f"the jax compatibility policy cannot be checked; re-export the bundle")
+  # The loop keeps context_size + 1 frames and the critic is warmed up for each history length.
+  size = manifest["context_size"]
+  if not 1 <= size <= MAX_CONTEXT_SIZE:
+    raise BundleError(f"{path}: 'context_size' {size} must be a small positive int (1..{MAX_CONTEXT_SIZE})")
 
 
 def verify_files(bundle_dir: str, manifest: dict) -> None:
@@ -196,13 +209,17 @@ def check_compatibility(manifest: dict, allow_jax_mismatch: bool = False) -> lis
 
 def load_npz(path: str) -> dict[str, np.ndarray]:
   """Arrays of an .npz without unpickling anything (object arrays are refused)."""
+  # Truncated or corrupted archives are named here (zipfile's own BadZipFile says nothing about which file);
+  # a file that is not an archive at all is tested first, since np.load would read it as a pickle.
+  if not zipfile.is_zipfile(path):
+    raise BundleError(f"{path}: not a readable .npz (not a zip archive: truncated or corrupted)")
   try:
     with np.load(path, allow_pickle=False) as z:
       return {k: z[k] for k in z.files}
   except ValueError as e:
     raise BundleError(f"{path}: holds something other than plain arrays ({e})") from None
-  except (OSError, EOFError) as e:
-    raise BundleError(f"{path}: not a readable .npz ({e})") from None
+  except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+    raise BundleError(f"{path}: not a readable .npz ({type(e).__name__}: {e})") from None
 
 
 def _check_arrays(arrays: dict[str, np.ndarray], avals: dict, path: str) -> None:
@@ -312,6 +329,33 @@ def load_function(bundle_dir: str, name: str, entry: dict) -> ExportedFunction:
   return ExportedFunction(name, exported, weights)
 
 
+def _check_critic(bundle_dir: str, manifest: dict, functions: dict[str, ExportedFunction]) -> None:
+  """The critic entry must name a loaded function with the critic's calling convention: a wrong one would
+  otherwise load and fail only at the first consensus, with a pytree error, mid-flight."""
+  entry = manifest.get("critic")
+  if entry is None:
+    return
+  path = os.path.join(bundle_dir, MANIFEST_FILE)
+  if not isinstance(entry, dict) or not isinstance(entry.get("function"), str):
+    raise BundleError(f"{path}: 'critic' must be null or an object with a 'function' name, got {entry!r}")
+  name = entry["function"]
+  if name not in functions:
+    raise BundleError(f"{path}: critic.function {name!r} is not in 'functions' ({sorted(functions)})")
+  fn = functions[name]
+  args = fn.arg_avals[1:]
+  outs = jax.tree_util.tree_unflatten(fn.exported.out_tree, fn.exported.out_avals)
+  expected = f"({', '.join(CRITIC_ARGS)}) -> ({', '.join(CRITIC_OUTPUTS)})"
+  if len(args) != len(CRITIC_ARGS) or not isinstance(outs, (tuple, list)) or len(outs) != len(CRITIC_OUTPUTS):
+    raise BundleError(f"{path}: critic.function {name!r} takes {len(args)} arguments after the weights and "
+                      f"returns {len(outs) if isinstance(outs, (tuple, list)) else 1} outputs, a critic is "
+                      f"{expected}")
+  inputs, outputs = declared_io(fn.exported, CRITIC_ARGS, CRITIC_OUTPUTS)
+  declared = manifest["functions"][name]
+  if inputs != declared["inputs"] or outputs != declared["outputs"]:
+    raise BundleError(f"{path}: critic.function {name!r} declares inputs {sorted(declared['inputs'])} and outputs "
+                      f"{sorted(declared['outputs'])}, a critic is {expected}")
+
+
 def load_bundle(bundle_dir: str, allow_jax_mismatch: bool = False) -> Bundle:
   """Verifies a bundle directory (see the module docstring) and loads its functions."""
   manifest = read_manifest(bundle_dir)
@@ -336,5 +380,6 @@ def load_bundle(bundle_dir: str, allow_jax_mismatch: bool = False) -> Bundle:
     raise BundleError(f"{bundle_dir}/{MANIFEST_FILE}: {INITIAL_STATE_FILE} is not among the hashed files")
   state = load_npz(state_path)
   _check_arrays(state, policy_fn.arg_avals[1], state_path)
+  _check_critic(bundle_dir, manifest, functions)
   policy = Policy(policy_fn, state, tuple(manifest["image_shape"]), manifest["actions"])
   return Bundle(os.path.abspath(bundle_dir), manifest, functions, policy, warnings)

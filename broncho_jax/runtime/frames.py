@@ -11,12 +11,14 @@ confident-looking argmax; the only safe answer to such a frame is no motion. The
   saturated      more than `saturated_fraction` of the pixels at or above `saturated_level` in every
                  channel: lens against the mucosa, light too strong, a white test pattern
   stale          bit-identical to the previous frame (a frozen driver: real sensors never repeat a frame
-                 exactly), the timestamp did not advance, or the frame is older than `max_age_s`
+                 exactly), the timestamp did not advance or is not finite (NaN, inf), or the frame
+                 is older than `max_age_s`
 """
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import time
 
 import numpy as np
@@ -85,6 +87,10 @@ class FrameChecker:
     digest = hashlib.blake2b(x.tobytes(), digest_size=16).digest()
     self._repeats = self._repeats + 1 if digest == self._last_digest else 0
     self._last_digest = digest
+    if timestamp is not None and not math.isfinite(timestamp):
+      # NaN compares false with everything: it would pass the ordering and age checks below and, kept as the
+      # last timestamp, switch the ordering check off for the frames after it. Its age is unknown: stale.
+      return FrameProblem("stale", f"timestamp {timestamp} is not a finite number: the frame's age is unknown")
     last = self._last_ts
     if timestamp is not None:
       self._last_ts = timestamp if last is None else max(last, timestamp)

@@ -159,3 +159,72 @@ def test_actions_must_be_the_action_enum_in_order(copy, actions):
   _rewrite(copy, lambda m: m.update(actions=actions))
   with pytest.raises(B.BundleError, match=r"manifest\.json: 'actions' .*\(broncho_jax/actions\.py\)"):
     B.load_bundle(copy)
+
+
+@pytest.mark.parametrize("version", ["unknown", "", "v", "latest"])
+def test_an_unparseable_jax_version_is_refused(copy, version):
+  """It used to load with a warning: no version number, so the compatibility policy cannot be applied."""
+  _rewrite(copy, lambda m: m.update(jax_version=version))
+  with pytest.raises(B.BundleError, match=rf"manifest\.json: 'jax_version' {version!r} is not a version"):
+    B.load_bundle(copy)
+
+
+@pytest.mark.parametrize("size", [-5, 0, 10 ** 6, 1e6, True])
+def test_context_size_must_be_a_small_positive_int(copy, size):
+  _rewrite(copy, lambda m: m.update(context_size=size))
+  with pytest.raises(B.BundleError, match=r"manifest\.json: 'context_size'"):
+    B.load_bundle(copy)
+
+
+@pytest.mark.parametrize("keep", [0, 1, 100, 0.5, 0.999])
+def test_a_truncated_weights_file_is_a_bundle_error(copy, keep):
+  path = os.path.join(copy, "policy_step.weights.npz")
+  with open(path, "rb") as f:
+    data = f.read()
+  with open(path, "wb") as f:
+    f.write(data[:int(keep * len(data)) if isinstance(keep, float) else keep])
+  _rewrite(copy, lambda m: None)                 # resealed: the hash check passes, the reader must not crash
+  with pytest.raises(B.BundleError, match=r"policy_step\.weights\.npz: not a readable \.npz"):
+    B.load_bundle(copy)
+
+
+def _add_function(bundle_dir, name, arg_names, out_names):
+  """Adds a tiny critic-shaped function (symbolic history and candidate counts, as the real critic's export)."""
+  import jax.numpy as jnp
+  from broncho_jax import export
+  m = B.read_manifest(bundle_dir)
+  writer = export.BundleWriter(bundle_dir, ("cpu",), overwrite=True)
+  writer.functions, writer.files = dict(m["functions"]), list(m["files"])
+  n, k = jax.export.symbolic_shape("n, k")
+
+  def fn(w, history, candidates, target):
+    scores = w["bias"] + jnp.mean(history.astype(jnp.float32)) * 0 + candidates.sum(-1).astype(jnp.float32) \
+        + jnp.mean(target.astype(jnp.float32)) * 0
+    return scores, jnp.argmin(scores).astype(jnp.int32)
+
+  args = (jax.ShapeDtypeStruct((n, 64, 85, 3), jnp.uint8), jax.ShapeDtypeStruct((k, 5), jnp.int32),
+          jax.ShapeDtypeStruct((64, 85, 3), jnp.uint8))
+  writer.export_function(name, fn, args, {"bias": np.zeros((), np.float32)}, arg_names=arg_names,
+                         out_names=out_names)
+  keep = {k: v for k, v in m.items() if k not in ("format", "format_version", "created", "jax_version",
+                                                  "jaxlib_version", "functions", "files", "manifest_sha256")}
+  writer.finish({**keep, "critic": {"function": name, "steps": 5}})
+
+
+def test_a_critic_entry_must_name_a_critic_shaped_function(copy):
+  """A critic entry pointing at the wrong function used to load and fail at the first consensus (pytree error)."""
+  for function in ("critic_decision", "policy_step"):
+    _rewrite(copy, lambda m: m.update(critic={"function": function}))
+    with pytest.raises(B.BundleError, match=rf"manifest\.json: critic\.function {function!r}"):
+      B.load_bundle(copy)
+  _add_function(copy, "critic_decision", ("frames", "actions", "goal"), B.CRITIC_OUTPUTS)   # other names
+  with pytest.raises(B.BundleError, match=r"critic\.function 'critic_decision' .*history_frames"):
+    B.load_bundle(copy)
+
+
+def test_a_critic_shaped_function_loads(copy):
+  _add_function(copy, "critic_decision", B.CRITIC_ARGS, B.CRITIC_OUTPUTS)
+  b = B.load_bundle(copy)
+  scores, best = b.critic(np.zeros((3, 64, 85, 3), np.uint8), np.asarray([[1] * 5, [0] * 5], np.int32),
+                          np.zeros((64, 85, 3), np.uint8))
+  assert np.asarray(scores).tolist() == [5.0, 0.0] and int(best) == 1
