@@ -90,10 +90,13 @@ def unit(module: str) -> str:
 @pytest.fixture(scope="module")
 def graph() -> dict[str, set[str]]:
   """module -> the internal modules it imports."""
-  return {m: {t for t in map(_internal, imported_names(p, m)) if t and t != m} for m, p in MODULES.items()}
+  # `from broncho_jax import actions` also names the package itself, whose __init__ is empty (checked below).
+  return {m: {t for t in map(_internal, imported_names(p, m)) if t and t not in (m, "broncho_jax")}
+          for m, p in MODULES.items()}
 
 
 def test_every_unit_has_a_rank_and_no_loose_root_module():
+  assert imported_names(MODULES["broncho_jax"], "broncho_jax") == set(), "broncho_jax/__init__.py must import nothing"
   loose = sorted(m for m in MODULES if m.count(".") == 1 and m.startswith("broncho_jax.")
                  and os.path.basename(MODULES[m]) != "__init__.py" and m.split(".")[1] not in ROOT_LEAVES)
   assert loose == [], f"loose modules at the package root (give them a package): {loose}"
@@ -172,7 +175,7 @@ def test_configs_import_only_ml_collections_and_rank0_leaves(graph):
                        for f in os.listdir(os.path.join(REPO, "experiments")) if f.endswith(".py")})
   for m, path in sorted(config_files.items()):
     names = imported_names(path, m)
-    for t in {_internal(n) for n in names} - {None}:
+    for t in {_internal(n) for n in names} - {None, "broncho_jax"}:
       if RANKS.get(unit(t)) != 0:
         bad.append(f"{m} imports {t} (rank {RANKS.get(unit(t))})")
     bad += [f"{m} imports {lib}" for lib in sorted(_external(names) - CONFIG_LIBRARIES - {"numpy"})]

@@ -31,12 +31,11 @@ import numpy as np
 from flax import nnx
 
 from broncho_jax.actions import NUM_ACTIONS
+from broncho_jax.formats.bundle import CRITIC_ARGS, CRITIC_OUTPUTS  # noqa: F401  (the bundle's names)
 from broncho_jax.metrics import lpips as lpips_lib
 from broncho_jax.models import diffusion, dit as dit_lib
 
 CRITIC_FUNCTION = "critic_decision"
-CRITIC_ARGS = ("history_frames", "candidates", "target_view")
-CRITIC_OUTPUTS = ("scores", "best")
 NOISE_KEY = "noise_key"          # the critic's fixed key travels with its weights (raw uint32 key data)
 SCHEDULE_FIELDS = ("betas", "alphas", "alphas_cumprod", "alphas_cumprod_prev", "posterior_variance")
 # The experiments' horizons (experiments/world_model.py): the DiT window is 1 context + K future frames.

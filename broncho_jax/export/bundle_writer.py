@@ -32,8 +32,8 @@ from flax import nnx
 from broncho_jax import actions as A
 from broncho_jax.models import policy_step as PS
 from broncho_jax.train import restore
-# The format's constants and hashing live with the loader, so writer and reader cannot drift apart.
-from broncho_jax.runtime.bundle import (BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, INITIAL_STATE_FILE, MANIFEST_FILE,
+# The format's constants and hashing are shared with the loader (formats/bundle.py): they cannot drift apart.
+from broncho_jax.formats.bundle import (BUNDLE_FORMAT, BUNDLE_FORMAT_VERSION, INITIAL_STATE_FILE, MANIFEST_FILE,
                                         POLICY_ARGS, POLICY_FUNCTION, POLICY_OUTPUTS, canonical_manifest_digest,
                                         named_specs, path_name, sha256_file)
 from broncho_jax.constants import FRAME_HEIGHT, FRAME_WIDTH
@@ -85,7 +85,8 @@ class BundleWriter:
       out_tree = dict(zip(out_names, out_tree, strict=True))
     entry = {"file": fn_file, "weights": w_file, "num_weights": len(weights_np),
              "num_parameters": int(sum(v.size for v in weights_np.values())),
-             "inputs": named_specs(in_args), "outputs": named_specs(out_tree),
+             "inputs": named_specs(jax.tree_util.tree_flatten_with_path(in_args)[0]),
+             "outputs": named_specs(jax.tree_util.tree_flatten_with_path(out_tree)[0]),
              "platforms": list(exported.platforms),
              "calling_convention_version": int(exported.calling_convention_version)}
     self.functions[name] = entry

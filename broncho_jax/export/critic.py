@@ -22,8 +22,8 @@ from broncho_jax.agents.critic import (CRITIC_ARGS, CRITIC_FUNCTION, CRITIC_OUTP
 from broncho_jax.export.bundle_writer import BundleWriter
 from broncho_jax.metrics import lpips as lpips_lib
 from broncho_jax.models import dit as dit_lib, vae as vae_lib
-from broncho_jax.runtime import bundle as bundle_lib
-from broncho_jax.runtime.bundle import path_name
+from broncho_jax.formats import bundle as bundle_lib
+from broncho_jax.formats.bundle import path_name
 from broncho_jax.train import restore
 from broncho_jax.train.tasks.world_model import make_schedule
 
