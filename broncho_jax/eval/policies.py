@@ -66,7 +66,7 @@ class _OraclePolicy:
     plan, sub = self.env.plans[i], int(np.asarray(self.env.subgoal)[i])
     dec, self.carries[i] = env_lib._expert_jit(plan.path, self.carries[i], self.env.states.position[i],
                                                self.env.states.rotation[i], jnp.float32(plan.subgoal_s[sub]),
-                                               self.env.cfg.oracle)
+                                               self.env.cfg.oracle, self.env.single.scene)
     return dec
 
   def __call__(self, obs, goal, active):

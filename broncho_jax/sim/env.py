@@ -113,7 +113,7 @@ class BronchoEnv:
     """The oracle's decision for the current state and subgoal (advances its path-progress memory)."""
     out, self.oracle_carry = _expert_jit(self.plan.path, self.oracle_carry, self.state.position,
                                          self.state.rotation, jnp.float32(self.plan.subgoal_s[self.subgoal]),
-                                         self.cfg.oracle)
+                                         self.cfg.oracle, self.scene)
     return jax.device_get(out)
 
   def branch_id(self) -> int:
@@ -170,7 +170,7 @@ def expert_plan(scene, plan: planner.Plan, state: kinematics.ScopeState, subgoal
     if len(out) == steps:
       break
     dec, carry = _expert_jit(plan.path, carry, state.position, state.rotation, jnp.float32(plan.subgoal_s[j]),
-                             cfg.oracle)
+                             cfg.oracle, scene)
     a = int(dec.action)
     if a == A.Action.SWITCH:
       if j >= plan.num_subgoals - 1:

@@ -8,6 +8,14 @@ vertical bend, switch), so a set has 1-4 members and never an opposed pair. The 
 subgoal is reached, else the bend on the larger error, else the translation. A no-progress guard widens the
 dead band when the tip has not advanced for a while, which stops up/down oscillation in lumens barely
 wider than the scope. Pure JAX: vmapped over scopes in the batched environment.
+
+The wall (given the scene): heading errors alone say nothing about a tip that drifted off-centre -- a
+forward along the wall keeps the look-ahead point in the dead band while the tip slides on the mucosa. So
+forward is acceptable only if the step ends at least `wall_margin_mm` clear of where the kinematics count a
+contact (or moves the tip away from the wall); otherwise the bend that turns the optical axis toward the
+lumen (against the wall's normal) is acceptable and is the label, replacing any bend of that axis toward the
+wall. A heading bend is acceptable only if the forward after it would be clear too. The margin (0.4 mm) is a fifth of a forward step: a step along an axis tilted 12 deg toward the wall
+(under one and a half bends) closes it, so the expert turns before contact instead of after.
 """
 from __future__ import annotations
 
@@ -18,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from broncho_jax import actions as A
+from broncho_jax.sim.scene import lumen_sdf
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +40,11 @@ class OracleConfig:
   window_back: int = 8               # path samples searched behind / ahead of the last progress
   window_ahead: int = 16
   stuck_steps: int = 10              # steps without progress before the dead band widens
+  # The wall (with a scene): kinematics.ScopeSpec's contact threshold (tip radius - wall compliance) and blend.
+  wall_clearance_mm: float = 1.3
+  wall_margin_mm: float = 0.4         # see the module docstring
+  blend_mm: float = 1.0
+  step_mm: float = A.TRANSLATION_STEP_MM
 
 
 class PathArrays(NamedTuple):
@@ -87,9 +101,44 @@ def heading_errors(path: PathArrays, progress, position, rotation, lookahead_mm)
   return yaw, pitch
 
 
+def wall_guard(scene, position, rotation, cfg: OracleConfig):
+  """(forward keeps clear of a side wall, each bend keeps the next forward clear (4,) bool in the order
+  left, right, up, down, the inward bend (7,) one-hot or zeros, its axis: 0 horizontal, 1 vertical).
+
+  A move is clear when a forward step after it ends `wall_margin_mm` beyond the contact threshold, or
+  farther from the wall than the tip is now. Only a wall beside the tip counts (its normal at least 30 deg
+  off the optical axis): a wall straight ahead is the heading rule's business, and its normal says nothing
+  about which way to turn. `scene` None (no geometry given): everything is clear and no bend is asked for.
+  """
+  if scene is None:
+    return jnp.asarray(True), jnp.ones(4, bool), jnp.zeros(A.NUM_ACTIONS, bool), jnp.asarray(0)
+  sdf = lambda x: lumen_sdf(scene, x, cfg.blend_mm)  # noqa: E731
+  wall_now = -sdf(position)
+  inward = -jax.grad(sdf)(position)
+  c = rotation.T @ (inward / jnp.maximum(jnp.linalg.norm(inward), 1e-6))   # camera frame: x right, y down
+  side = jnp.hypot(c[0], c[1]) >= 0.5
+
+  def clear_along(axis_cam):
+    wall_next = -sdf(position + cfg.step_mm * (rotation @ axis_cam))
+    return (wall_next >= cfg.wall_clearance_mm + cfg.wall_margin_mm) | (wall_next > wall_now + 1e-3) | ~side
+
+  sa, ca = jnp.sin(jnp.deg2rad(A.BEND_STEP_DEG)), jnp.cos(jnp.deg2rad(A.BEND_STEP_DEG))
+  clear = clear_along(jnp.asarray([0.0, 0.0, 1.0]))
+  # The optical axis after one bend (kinematics: left/right about camera y, up/down about x, y pointing down).
+  after = jnp.stack([jnp.stack([-sa, 0.0, ca]), jnp.stack([sa, 0.0, ca]), jnp.stack([0.0, -sa, ca]),
+                     jnp.stack([0.0, sa, ca])])
+  bend_clear = jax.vmap(clear_along)(after)
+  horizontal = jnp.abs(c[0]) >= jnp.abs(c[1])
+  bend = jnp.where(horizontal, jnp.where(c[0] > 0, A.Action.RIGHT, A.Action.LEFT),
+                   jnp.where(c[1] < 0, A.Action.UP, A.Action.DOWN))
+  one_hot = (jnp.arange(A.NUM_ACTIONS) == bend) & ~clear
+  return clear, bend_clear, one_hot, jnp.where(horizontal, 0, 1)
+
+
 def expert_decision(path: PathArrays, carry: OracleCarry, position, rotation, subgoal_s,
-                    cfg: OracleConfig = OracleConfig()) -> tuple[OracleOutput, OracleCarry]:
-  """The expert's action and acceptable set toward the subgoal at arc length `subgoal_s`."""
+                    cfg: OracleConfig = OracleConfig(), scene=None) -> tuple[OracleOutput, OracleCarry]:
+  """The expert's action and acceptable set toward the subgoal at arc length `subgoal_s`; with the `scene`
+  (sim.scene.Scene) the labels also keep the tip off the wall (module docstring)."""
   progress = project(path, carry, position, cfg)
   s_tip = path.s[progress]
   best_s = jnp.maximum(carry.best_s, s_tip)
@@ -106,12 +155,24 @@ def expert_decision(path: PathArrays, carry: OracleCarry, position, rotation, su
   backward = remaining < -cfg.overshoot_mm
   right, left = yaw > band, yaw < -band
   up, down = pitch > band, pitch < -band
+  clear, bend_clear, inward, inward_axis = wall_guard(scene, position, rotation, cfg)
+  forward = forward & clear
+  # A heading bend that would aim the next step into the wall waits: a forward (clear) first moves the tip
+  # off it. Without this the inward bend and the heading bend undo each other cycle after cycle.
+  left, right, up, down = left & bend_clear[0], right & bend_clear[1], up & bend_clear[2], down & bend_clear[3]
+  # Near the wall the inward bend replaces the heading bends of its axis (never an opposed pair).
+  wall = ~clear
+  left, right = (jnp.where(wall & (inward_axis == 0), inward[A.Action.LEFT], left),
+                 jnp.where(wall & (inward_axis == 0), inward[A.Action.RIGHT], right))
+  up, down = (jnp.where(wall & (inward_axis == 1), inward[A.Action.UP], up),
+              jnp.where(wall & (inward_axis == 1), inward[A.Action.DOWN], down))
   acceptable = jnp.stack([forward, backward, left, right, up, down, reached])
 
   bend_h = jnp.where(yaw > 0, A.Action.RIGHT, A.Action.LEFT)
   bend_v = jnp.where(pitch > 0, A.Action.UP, A.Action.DOWN)
   h_ok, v_ok = left | right, up | down
   bend = jnp.where(h_ok & (~v_ok | (jnp.abs(yaw) >= jnp.abs(pitch))), bend_h, bend_v)
+  bend = jnp.where(wall, jnp.argmax(inward), bend)
   translate = jnp.where(backward, A.Action.BACKWARD, A.Action.FORWARD)
   action = jnp.where(reached, A.Action.SWITCH, jnp.where(h_ok | v_ok, bend, translate))
   # Never an empty set: with nothing flagged (aligned, short of the subgoal, heading in the dead band but

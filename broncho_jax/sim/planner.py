@@ -102,7 +102,7 @@ def _flight_fn(scene: Scene, path, position, rotation, *, steps: int, spec, ocfg
 
   def body(c, _):
     st, oc, done = c
-    out, oc = oracle_lib.expert_decision(path, oc, st.position, st.rotation, end_s, ocfg)
+    out, oc = oracle_lib.expert_decision(path, oc, st.position, st.rotation, end_s, ocfg, scene)
     action = jnp.where(out.action == A.Action.SWITCH, A.Action.SWITCH, out.action)
     done = done | (action == A.Action.SWITCH)
     st2, _ = kinematics.step_scope(scene, st, jnp.where(done, A.Action.SWITCH, action), spec)

@@ -27,7 +27,7 @@ def _expert_episode(scene: Scene, path, subgoal_s, num_subgoals, state, key, mis
 
   def body(c, t):
     st, oc, j, done, left = c
-    out, oc = oracle_lib.expert_decision(path, oc, st.position, st.rotation, subgoal_s[j], ocfg)
+    out, oc = oracle_lib.expert_decision(path, oc, st.position, st.rotation, subgoal_s[j], ocfg, scene)
     k_start, k_act, k_miss = jax.random.split(jax.random.fold_in(key, t), 3)
     start = (left == 0) & (jax.random.uniform(k_start) < epsilon) & ~out.acceptable[A.Action.SWITCH]
     left = jnp.where(start, burst, left)
@@ -94,7 +94,7 @@ def rollout_explore(scene: Scene, states, keys, *, steps: int, spec: kinematics.
   return jax.vmap(fn, in_axes=(None, 0, 0))(scene, states, keys)
 
 
-def _relabel_episode(path, subgoal_s, num_subgoals, positions, rotations, fixed_goal, *, ocfg):
+def _relabel_episode(scene, path, subgoal_s, num_subgoals, positions, rotations, fixed_goal, *, ocfg):
   carry = oracle_lib.initial_carry(path, positions[0])
   last = num_subgoals - 1
 
@@ -102,7 +102,7 @@ def _relabel_episode(path, subgoal_s, num_subgoals, positions, rotations, fixed_
     oc, j = c
     pos, rot, fixed = x
     goal = jnp.where(fixed >= 0, jnp.minimum(fixed, last), j)
-    out, oc2 = oracle_lib.expert_decision(path, oc, pos, rot, subgoal_s[goal], ocfg)
+    out, oc2 = oracle_lib.expert_decision(path, oc, pos, rot, subgoal_s[goal], ocfg, scene)
     # The tracked subgoal advances when the expert would switch at it. It is read only by tracked steps, whose
     # decision is toward it, so one decision serves both.
     j2 = jnp.where((out.action == A.Action.SWITCH) & (j < last), j + 1, j)
@@ -114,13 +114,14 @@ def _relabel_episode(path, subgoal_s, num_subgoals, positions, rotations, fixed_
 
 @functools.partial(jax.jit, static_argnames=("ocfg",))
 def relabel_expert(path, subgoal_s, num_subgoals, positions, rotations, fixed_goal,
-                   ocfg: oracle_lib.OracleConfig = oracle_lib.OracleConfig()):
+                   ocfg: oracle_lib.OracleConfig = oracle_lib.OracleConfig(), scene: Scene | None = None):
   """The expert's labels for states someone else flew, toward a plan's subgoals (goal relabelling).
 
   positions (T, 3), rotations (T, 3, 3): the visited states in order; `fixed_goal` (T,) int: the subgoal index
   each state is labelled toward, or -1 to track it (the first subgoal the expert would not yet have switched
   at, as if it had flown these states itself). Returns per-state records: action, acceptable (7,), goal index
-  and the path generation at the state. Pad T to a fixed length to compile once.
+  and the path generation at the state. Pad T to a fixed length to compile once. With the `scene` the labels
+  also keep the tip off the wall (oracle.wall_guard).
   """
-  return _relabel_episode(path, subgoal_s, num_subgoals, positions, rotations, jnp.asarray(fixed_goal, jnp.int32),
+  return _relabel_episode(scene, path, subgoal_s, num_subgoals, positions, rotations, jnp.asarray(fixed_goal, jnp.int32),
                           ocfg=ocfg)
