@@ -4,12 +4,14 @@ One directory per episode under a root; the layout is specified in docs/recorded
 appended to `steps.jsonl` as they happen and frames written as PNGs, so a crash loses at most the step in
 flight; `episode.json` is written last, atomically, when the episode is closed, and is what marks an
 episode as complete. Only numpy, json and OpenCV are imported: the thin runtime imports this module.
-Every reading error is a ValueError naming the file and the step (or line) it is about.
+Every reading error is a ValueError naming the file, the step (or line) and the field it is about; types are
+strict (a JSON bool is not an int, "false" is not a bool) and image paths must stay inside the episode directory.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 from typing import Any, Iterator
@@ -162,67 +164,144 @@ def _read_image(path: str, where: str) -> np.ndarray:
   return np.ascontiguousarray(img)
 
 
+def _is_int(value) -> bool:
+  # JSON true/false arrive as Python bools, which are ints: `true` must not read as 1.
+  return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+  return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _finite_float(value) -> float | None:
+  """float(value), or None when it is NaN, infinite or too large for a float (a huge JSON integer)."""
+  try:
+    f = float(value)
+  except OverflowError:
+    return None
+  return f if math.isfinite(f) else None
+
+
+def _load_json(text: str, where: str):
+  """json.loads with every parse failure as a ValueError naming `where`: malformed text, ints past Python's
+  digit limit (a plain ValueError) and nesting deep enough to exhaust the recursion limit."""
+  try:
+    return json.loads(text)
+  except (ValueError, RecursionError) as e:
+    raise ValueError(f"{where}: not valid JSON ({type(e).__name__}: {str(e)[:200]})") from None
+
+
+def _episode_file(path: str, rel, where: str, key: str) -> str:
+  """The file a step's `image`/`goal` names, refused unless it lies inside the episode directory.
+
+  The path is relative to the episode directory; an absolute path, `..` components or a symlink that
+  resolve outside it are refused, so a crafted recording cannot make the reader open arbitrary files."""
+  if not isinstance(rel, str) or not rel.strip():
+    raise ValueError(f"{where}: {key!r} must be a non-empty string (a path relative to the episode directory), "
+                     f"got {rel!r}")
+  if "\0" in rel:
+    raise ValueError(f"{where}: {key!r} contains a NUL character")
+  if os.path.isabs(rel):
+    raise ValueError(f"{where}: {key!r} is an absolute path {rel!r}; paths must be relative to the episode "
+                     f"directory")
+  root = os.path.realpath(path)
+  full = os.path.realpath(os.path.join(root, rel))
+  if full == root or os.path.commonpath([root, full]) != root:
+    raise ValueError(f"{where}: {key!r} path {rel!r} resolves outside the episode directory {path} "
+                     f"(to {full}); refused")
+  return full
+
+
 def read_metadata(path: str) -> dict[str, Any]:
   meta_file = os.path.join(path, EPISODE_FILE)
   if not os.path.exists(meta_file):
     raise ValueError(f"{meta_file}: missing: the episode was never closed (incomplete recording); close it or "
                      f"remove the directory")
   try:
-    with open(meta_file) as f:
-      meta = json.load(f)
-  except (json.JSONDecodeError, UnicodeDecodeError) as e:
-    raise ValueError(f"{meta_file}: not valid JSON ({e})") from None
+    with open(meta_file, encoding="utf-8") as f:
+      text = f.read()
+  except (OSError, UnicodeDecodeError) as e:
+    raise ValueError(f"{meta_file}: unreadable ({type(e).__name__}: {e})") from None
+  meta = _load_json(text, meta_file)
   if not isinstance(meta, dict) or meta.get("format") != FORMAT:
     raise ValueError(f"{meta_file}: not a recorded episode (format must be {FORMAT!r})")
-  if meta.get("version") != VERSION:
-    raise ValueError(f"{meta_file}: format version {meta.get('version')!r}, this reader knows {VERSION}")
+  version = meta.get("version")
+  if not _is_int(version) or version != VERSION:
+    raise ValueError(f"{meta_file}: 'version': format version {version!r}, this reader knows {VERSION}")
   n = meta.get("num_steps")
-  if not isinstance(n, int) or n < 1:
-    raise ValueError(f"{meta_file}: num_steps must be a positive integer, got {n!r}")
+  if not _is_int(n) or n < 1:
+    raise ValueError(f"{meta_file}: 'num_steps' must be a positive integer, got {n!r}")
   if not isinstance(meta.get("domain"), str) or not meta["domain"]:
-    raise ValueError(f"{meta_file}: 'domain' must be a non-empty string")
+    raise ValueError(f"{meta_file}: 'domain' must be a non-empty string, got {meta.get('domain')!r}")
   meta.setdefault("trajectory_id", os.path.basename(os.path.normpath(path)))
   for key, default in _META_DEFAULTS.items():
     meta.setdefault(key, default)
   for key in schema.EPISODE_META_FIELDS:
     if not isinstance(meta[key], str):
       raise ValueError(f"{meta_file}: {key!r} must be a string, got {meta[key]!r}")
+  if not meta["trajectory_id"]:  # the train/val split is drawn from it: an empty id would lump episodes together
+    raise ValueError(f"{meta_file}: 'trajectory_id' must be a non-empty string (or absent: the directory name)")
+  if not isinstance(meta.get("extra", {}), dict):
+    raise ValueError(f"{meta_file}: 'extra' must be a JSON object, got {meta['extra']!r}")
   return meta
 
 
+# Integer step fields: (default, smallest allowed). The upper bound keeps them inside int64 storage.
+_STEP_INTS = {"subgoal_index": (0, 0), "generation": (-1, -1)}
+_MAX_INT = 2**31 - 1
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
 def _parse_step(raw: str, t: int, where: str) -> dict[str, Any]:
-  try:
-    line = json.loads(raw)
-  except json.JSONDecodeError as e:
-    raise ValueError(f"{where}: not valid JSON ({e})") from None
+  line = _load_json(raw, where)
   if not isinstance(line, dict):
-    raise ValueError(f"{where}: a step must be a JSON object")
-  if line.get("t", t) != t:
-    raise ValueError(f"{where}: step index {line.get('t')!r}, expected {t} (steps must be consecutive)")
+    raise ValueError(f"{where}: a step must be a JSON object, got {type(line).__name__}")
+  if "t" in line and (not _is_int(line["t"]) or line["t"] != t):
+    raise ValueError(f"{where}: 't': step index {line['t']!r}, expected {t} (steps must be consecutive integers)")
   for key in ("image", "goal", "action"):
     if key not in line:
       raise ValueError(f"{where}: missing {key!r}")
+  for key in ("image", "goal"):  # resolved against the episode directory (and refused outside it) when read
+    if not isinstance(line[key], str) or not line[key].strip():
+      raise ValueError(f"{where}: {key!r} must be a non-empty string (a path relative to the episode directory), "
+                       f"got {line[key]!r}")
   try:
     act = int(A.parse_action(line["action"]))
+  except ValueError as e:
+    raise ValueError(f"{where}: 'action': {e}") from None
+  try:
     executed = act if line.get("executed_action") is None else int(A.parse_action(line["executed_action"]))
   except ValueError as e:
-    raise ValueError(f"{where}: {e}") from None
+    raise ValueError(f"{where}: 'executed_action': {e}") from None
   acceptable = line.get("acceptable")
   if acceptable is not None and not isinstance(acceptable, list):
-    raise ValueError(f"{where}: 'acceptable' must be a list of actions or null")
+    raise ValueError(f"{where}: 'acceptable' must be a list of actions or null, got {acceptable!r}")
   mask = _acceptable_mask(act, acceptable, where)
   pose = line.get("pose")
-  pose = np.full(7, np.nan, np.float32) if pose is None else np.asarray(pose, np.float32)
-  if pose.shape != (7,):
-    raise ValueError(f"{where}: pose must be 7 numbers or null")
+  if pose is None:
+    pose = np.full(7, np.nan, np.float32)
+  else:
+    if not isinstance(pose, list) or len(pose) != 7 or not all(_is_number(v) for v in pose):
+      raise ValueError(f"{where}: 'pose' must be 7 numbers (position mm, quaternion w x y z) or null, got {pose!r}")
+    # Checked before the float32 cast, which would turn a number past its range into inf.
+    values = [_finite_float(v) for v in pose]
+    if any(v is None or abs(v) > _FLOAT32_MAX for v in values):
+      raise ValueError(f"{where}: 'pose' must be finite numbers (null marks an unknown pose), got {pose!r}")
+    pose = np.asarray(values, np.float32)
   ints = {}
-  for key, default in (("subgoal_index", 0), ("generation", -1)):
+  for key, (default, low) in _STEP_INTS.items():
     value = line.get(key, default)
-    if not isinstance(value, int) or isinstance(value, bool):
-      raise ValueError(f"{where}: {key!r} must be an integer, got {value!r}")
+    if not _is_int(value) or not low <= value <= _MAX_INT:
+      raise ValueError(f"{where}: {key!r} must be an integer in [{low}, {_MAX_INT}], got {value!r}")
     ints[key] = value
+  contact = line.get("contact", False)
+  if not isinstance(contact, bool):  # "false" or 0 must not be read by truthiness
+    raise ValueError(f"{where}: 'contact' must be true or false (a JSON bool), got {contact!r}")
+  time_s = line.get("time_s")
+  if time_s is not None and (not _is_number(time_s) or _finite_float(time_s) is None):
+    raise ValueError(f"{where}: 'time_s' must be a finite number or null, got {time_s!r}")
   return {"image": line["image"], "goal": line["goal"], "action": act, "executed": executed, "acceptable": mask,
-          "pose": pose, "contact": bool(line.get("contact", False)), **ints}
+          "pose": pose, "contact": contact, **ints}
 
 
 def read_episode(path: str) -> dict[str, Any]:
@@ -231,17 +310,21 @@ def read_episode(path: str) -> dict[str, Any]:
   steps_file = os.path.join(path, STEPS_FILE)
   if not os.path.exists(steps_file):
     raise ValueError(f"{steps_file}: missing")
-  with open(steps_file) as f:
-    lines = [ln for ln in f.read().splitlines() if ln.strip()]
+  try:
+    with open(steps_file, encoding="utf-8") as f:
+      lines = [ln for ln in f.read().splitlines() if ln.strip()]
+  except (OSError, UnicodeDecodeError) as e:
+    raise ValueError(f"{steps_file}: unreadable ({type(e).__name__}: {e})") from None
   if len(lines) != meta["num_steps"]:
     raise ValueError(f"{steps_file}: {len(lines)} steps, but {EPISODE_FILE} says {meta['num_steps']}")
   steps = [_parse_step(raw, t, f"{steps_file} line {t + 1} (step {t})") for t, raw in enumerate(lines)]
   goals: dict[str, np.ndarray] = {}
   images = []
   for t, s in enumerate(steps):
-    images.append(_read_image(os.path.join(path, s["image"]), f"step {t}"))
+    where = f"{steps_file} line {t + 1} (step {t})"
+    images.append(_read_image(_episode_file(path, s["image"], where, "image"), f"step {t}"))
     if s["goal"] not in goals:
-      goals[s["goal"]] = _read_image(os.path.join(path, s["goal"]), f"goal of step {t}")
+      goals[s["goal"]] = _read_image(_episode_file(path, s["goal"], where, "goal"), f"goal of step {t}")
   n = len(steps)
   first, last = np.zeros(n, bool), np.zeros(n, bool)
   first[0], last[-1] = True, True

@@ -220,6 +220,94 @@ def test_malformed_recording_names_file_and_step(tmp_path, case, message):
     build.build_user(str(tmp_path / "rec"), str(tmp_path / "out"))
 
 
+def _edit_step(ep_dir: str, line: int, **changes) -> None:
+  _edit_line(os.path.join(ep_dir, recorded.STEPS_FILE), line, **changes)
+
+
+def _write_file(path: str, data: bytes, mode: str = "wb") -> None:
+  with open(path, mode) as f:
+    f.write(data)
+
+
+def _edit_meta(ep_dir: str, **changes) -> None:
+  path = os.path.join(ep_dir, recorded.EPISODE_FILE)
+  with open(path) as f:
+    meta = json.load(f)
+  meta.update(changes)
+  with open(path, "w") as f:
+    json.dump(meta, f)
+
+
+def _replace_line(path: str, line: int, text: str) -> None:
+  with open(path) as f:
+    lines = f.read().splitlines()
+  lines[line] = text
+  with open(path, "w") as f:
+    f.write("\n".join(lines) + "\n")
+
+
+def _outside_png(ep_dir: str) -> str:
+  """A readable PNG next to the recording root: outside the episode directory."""
+  path = os.path.join(os.path.dirname(os.path.dirname(ep_dir)), "outside.png")
+  recorded._write_png(path, np.full((64, 85, 3), 7, np.uint8))
+  return path
+
+
+def _symlinked_frame(ep_dir: str) -> None:
+  os.symlink(_outside_png(ep_dir), os.path.join(ep_dir, "frames", "link.png"))
+  _edit_line(os.path.join(ep_dir, recorded.STEPS_FILE), 1, image="frames/link.png")
+
+
+_LINE2 = r"steps\.jsonl line 2 \(step 1\): "
+# Hostile or mistyped fields: each must be a ValueError naming the file and the field (none may be accepted by
+# truthiness or int() coercion, read a file outside the episode, or escape as TypeError/RecursionError/...).
+HOSTILE_RECORDINGS = {
+    "contact string": (lambda d: _edit_step(d, 1, contact="false"), _LINE2 + "'contact' must be true or false"),
+    "contact int": (lambda d: _edit_step(d, 1, contact=1), _LINE2 + "'contact' must be true or false"),
+    "num_steps bool": (lambda d: _edit_meta(d, num_steps=True), r"episode\.json: 'num_steps' must be a positive"),
+    "version bool": (lambda d: _edit_meta(d, version=True), r"episode\.json: 'version'"),
+    "trajectory_id empty": (lambda d: _edit_meta(d, trajectory_id=""), r"episode\.json: 'trajectory_id'"),
+    "extra list": (lambda d: _edit_meta(d, extra=[1]), r"episode\.json: 'extra' must be a JSON object"),
+    "deep episode.json": (lambda d: _write_file(os.path.join(d, recorded.EPISODE_FILE), b"[" * 100_000),
+                          r"episode\.json: not valid JSON"),
+    "t bool": (lambda d: _edit_step(d, 1, t=True), _LINE2 + "'t': step index True"),
+    "t float": (lambda d: _edit_step(d, 1, t=1.0), _LINE2 + "'t': step index 1.0"),
+    "image traversal": (lambda d: _edit_step(d, 1, image=os.path.relpath(_outside_png(d), d)),
+                        _LINE2 + "'image' path .* resolves outside the episode directory"),
+    "image absolute": (lambda d: _edit_step(d, 1, image=_outside_png(d)), _LINE2 + "'image' is an absolute path"),
+    "goal absolute": (lambda d: _edit_step(d, 2, goal=_outside_png(d)),
+                      r"steps\.jsonl line 3 \(step 2\): 'goal' is an absolute path"),
+    "image symlink": (_symlinked_frame, _LINE2 + "'image' path 'frames/link.png' resolves outside"),
+    "image null": (lambda d: _edit_step(d, 1, image=None), _LINE2 + "'image' must be a non-empty string"),
+    "image number": (lambda d: _edit_step(d, 1, image=3), _LINE2 + "'image' must be a non-empty string"),
+    "goal list": (lambda d: _edit_step(d, 1, goal=["goals/000000.png"]), _LINE2 + "'goal' must be a non-empty"),
+    "executed float": (lambda d: _edit_step(d, 1, executed_action=2.5), _LINE2 + "'executed_action': unknown"),
+    "pose object": (lambda d: _edit_step(d, 1, pose={"x": 1}), _LINE2 + "'pose' must be 7 numbers"),
+    "pose bools": (lambda d: _edit_step(d, 1, pose=[True] * 7), _LINE2 + "'pose' must be 7 numbers"),
+    "pose NaN": (lambda d: _edit_step(d, 1, pose=[float("nan")] * 7), _LINE2 + "'pose' must be finite"),
+    "pose past float32": (lambda d: _edit_step(d, 1, pose=[0, 0, 0, 1, 0, 0, 1e300]), _LINE2 + "'pose' must be finite"),
+    "subgoal huge": (lambda d: _edit_step(d, 1, subgoal_index=10**30), _LINE2 + "'subgoal_index' must be an integer"),
+    "generation below -1": (lambda d: _edit_step(d, 1, generation=-5), _LINE2 + "'generation' must be an integer"),
+    "time_s NaN": (lambda d: _edit_step(d, 1, time_s=float("nan")), _LINE2 + "'time_s' must be a finite number"),
+    "time_s text": (lambda d: _edit_step(d, 1, time_s="soon"), _LINE2 + "'time_s' must be a finite number"),
+    "deep step": (lambda d: _replace_line(os.path.join(d, recorded.STEPS_FILE), 1, "[" * 100_000 + "]" * 100_000),
+                  _LINE2 + "not valid JSON"),
+    "5000-digit int": (lambda d: _replace_line(os.path.join(d, recorded.STEPS_FILE), 1, '{"t": ' + "9" * 5000 + "}"),
+                       _LINE2 + "not valid JSON"),
+    "not utf-8": (lambda d: _write_file(os.path.join(d, recorded.STEPS_FILE), b"\xff\xfe\n", "ab"),
+                  r"steps\.jsonl: unreadable"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_RECORDINGS))
+def test_hostile_recording_fields_name_file_and_field(tmp_path, case):
+  mutate, message = HOSTILE_RECORDINGS[case]
+  ep_dir = _one_step_recording(tmp_path / "rec")
+  mutate(ep_dir)
+  with pytest.raises(ValueError, match=message):
+    build.build_user(str(tmp_path / "rec"), str(tmp_path / "out"))
+
+
 def test_cli_data_build_prints_json(built, capsys):
   data_dir, out = built
   assert cli.main(["data", "build", "--dataset", "demos_exvivo", "--scale", str(SCALE), "--data-dir", data_dir,
