@@ -37,7 +37,7 @@ import numpy as np
 import trimesh
 from manifold3d import Manifold, OpType
 
-from broncho_jax.sim.tree import AirwayTree, Branch
+from broncho_jax.sim.tree import MAX_COORDINATE_MM, MAX_RADIUS_MM, AirwayTree, Branch
 
 CENTERLINE_FORMAT = "broncho-centerline/1"
 MESH_SUFFIXES = (".ply", ".stl", ".obj")
@@ -102,6 +102,28 @@ def _opt_str(x) -> str:
   return "" if x is None else str(x)
 
 
+def _is_int(value) -> bool:
+  # JSON true/false load as Python bools, which are ints; 3.9 is not a node id.
+  return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _radius(value, what: str, bad) -> float:
+  """A sample's radius: NaN when unknown (None), else a finite number in (0, MAX_RADIUS_MM]."""
+  if value is None:
+    return np.nan
+  if not isinstance(value, (int, float)) or isinstance(value, bool):
+    raise bad(f"{what} has a malformed radius {value!r} (a number in mm, or null)")
+  try:
+    r = float(value)
+  except OverflowError:  # an integer too large for a float
+    r = np.inf
+  if np.isfinite(r) and r <= 0:
+    raise bad(f"{what} has a non-positive radius {value!r}")
+  if not np.isfinite(r) or r > MAX_RADIUS_MM:
+    raise bad(f"{what} has an implausible radius {value!r} (must be finite, in (0, {MAX_RADIUS_MM:g}] mm)")
+  return r
+
+
 def _read_npz(path: pathlib.Path) -> dict:
   """NPZ -> the JSON-shaped dict (pickle-free: object arrays are refused)."""
   with np.load(path, allow_pickle=False) as z:
@@ -119,6 +141,9 @@ def _read_npz(path: pathlib.Path) -> dict:
   if len(ids) != n or len(radii) != n:
     raise ValueError("node_ids/radii must have one entry per position")
   off, en = np.asarray(arr["edge_offsets"]), np.asarray(arr["edge_nodes"])
+  for key, a in (("node_ids", np.asarray(ids)), ("edge_offsets", off), ("edge_nodes", en)):
+    if a.dtype.kind not in "iu":  # int() would truncate a float id (3.9 -> 3) into another node
+      raise ValueError(f"{key} must be an integer array, got dtype {a.dtype}")
   if off.ndim != 1 or len(off) < 2 or off[0] != 0 or off[-1] != len(en) or np.any(np.diff(off) < 0):
     raise ValueError("edge_offsets must rise from 0 to len(edge_nodes)")
   e_rad = arr.get("edge_radii", np.full(len(en), np.nan))
@@ -148,8 +173,8 @@ def _read(path: pathlib.Path) -> dict:
       data = _read_npz(path)
     else:
       raise ValueError(f"unsupported suffix {path.suffix!r}; use .json or .npz")
-  except (OSError, EOFError, KeyError, TypeError, json.JSONDecodeError, ValueError) as e:
-    raise ValueError(f"{path}: malformed centerline file ({e})") from e
+  except (OSError, EOFError, KeyError, TypeError, ValueError, RecursionError) as e:  # RecursionError: deep JSON
+    raise ValueError(f"{path}: malformed centerline file ({type(e).__name__}: {str(e)[:200]})") from None
   if not isinstance(data, dict) or data.get("format") != CENTERLINE_FORMAT:
     got = data.get("format") if isinstance(data, dict) else type(data).__name__
     raise ValueError(f"{path}: not a centerline file (format={got!r}, expected {CENTERLINE_FORMAT!r})")
@@ -172,7 +197,7 @@ def load_centerline(path, mesh=None) -> AirwayTree:
   data = _read(path)
   try:
     return _to_tree(data, mesh, path)
-  except (KeyError, TypeError, IndexError, ValueError) as e:  # structural surprises in hand-written JSON
+  except (KeyError, TypeError, IndexError, AttributeError, ValueError) as e:  # structural surprises in JSON
     if isinstance(e, ValueError) and str(e).startswith(f"{path}:"):
       raise  # already says which file and what is wrong
     raise ValueError(f"{path}: malformed centerline file ({type(e).__name__}: {e})") from e
@@ -187,30 +212,52 @@ def _to_tree(data: dict, mesh, path: pathlib.Path) -> AirwayTree:
     raise bad("needs non-empty 'nodes' and 'edges' lists")
   index: dict[int, int] = {}
   for k, nd in enumerate(nodes):
-    nid = int(nd.get("id", k))
+    if not isinstance(nd, dict):
+      raise bad(f"node {k} must be an object with 'position' (and optional 'id', 'radius'), got {nd!r}")
+    nid = nd.get("id", k)
+    if not _is_int(nid):
+      raise bad(f"node {k}: 'id' must be an integer, got {nid!r}")
     if nid in index:
       raise bad(f"duplicate node id {nid}")
-    index[nid] = k
-  pos = np.asarray([nd["position"] for nd in nodes], np.float64)
+    index[int(nid)] = k
+    p = nd.get("position")
+    if not isinstance(p, list) or len(p) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                          for v in p):
+      raise bad(f"node {k}: every node needs a finite 3-vector 'position' (mm), got {p!r}")
+  try:
+    pos = np.asarray([nd["position"] for nd in nodes], np.float64)
+  except OverflowError:  # an integer too large for a float
+    pos = np.full((len(nodes), 3), np.inf)
   if pos.shape != (len(nodes), 3) or not np.all(np.isfinite(pos)):
     raise bad("every node needs a finite 3-vector 'position' (mm)")
-  node_r = np.asarray([np.nan if nd.get("radius") is None else float(nd["radius"]) for nd in nodes])
+  if np.any(np.abs(pos) > MAX_COORDINATE_MM):
+    raise bad(f"node {int(np.argmax(np.abs(pos).max(1)))}: 'position' lies beyond +-{MAX_COORDINATE_MM:g} mm")
+  node_r = np.asarray([_radius(nd.get("radius"), f"node {k} ('radius')", bad) for k, nd in enumerate(nodes)])
 
   chains, ends = [], {}
   for e, ed in enumerate(edges):
+    if not isinstance(ed, dict):
+      raise bad(f"edge {e} must be an object with a 'nodes' list, got {ed!r}")
     ids = ed.get("nodes")
     if not isinstance(ids, list) or len(ids) < 2:
       raise bad(f"edge {e} needs a 'nodes' list of at least 2 node ids")
-    unknown = [i for i in ids if int(i) not in index]
+    if not all(_is_int(i) for i in ids):
+      raise bad(f"edge {e}: 'nodes' must be integer node ids, got {[i for i in ids if not _is_int(i)][:5]}")
+    unknown = [i for i in ids if i not in index]
     if unknown:
       raise bad(f"edge {e} refers to unknown node ids {unknown[:5]}")
     idx = [index[int(i)] for i in ids]
-    r = ed.get("radii") or [None] * len(idx)
+    r = ed.get("radii")
+    if r is None:
+      r = [None] * len(idx)
+    if not isinstance(r, list):
+      raise bad(f"edge {e}: 'radii' must be a list (one per node, null entries allowed), got {r!r}")
     if len(r) != len(idx):
       raise bad(f"edge {e} has {len(r)} radii for {len(idx)} nodes")
-    rad = np.asarray([node_r[i] if x is None else float(x) for i, x in zip(idx, r)])
-    if np.any(rad <= 0):
-      raise bad(f"edge {e} has a non-positive radius")
+    rad = np.asarray([node_r[i] if x is None else _radius(x, f"edge {e} ('radii')", bad) for i, x in zip(idx, r)])
+    for key in ("name", "lobe", "segment"):
+      if ed.get(key) is not None and not isinstance(ed[key], str):
+        raise bad(f"edge {e}: {key!r} must be a string, got {ed[key]!r}")
     if idx[-1] in ends:
       raise bad(f"node {ids[-1]} ends both edge {ends[idx[-1]]} and edge {e} (a merge or cycle, not a tree)")
     ends[idx[-1]] = e
@@ -264,8 +311,14 @@ def _to_tree(data: dict, mesh, path: pathlib.Path) -> AirwayTree:
                              name=name if piece == 0 else f"{name}#{piece}", lobe=lobe, segment=seg))
       prev = bid
     last_piece[e] = prev
-  tree = AirwayTree(branches, species=str(data.get("species", "human")), seed=0,
-                    tree_id=str(data.get("tree_id") or path.stem))
+  for key in ("species", "tree_id"):
+    if data.get(key) is not None and not isinstance(data[key], str):
+      raise bad(f"{key!r} must be a string, got {data[key]!r}")
+  try:  # the tree's own checks: plausible lengths and coordinates
+    tree = AirwayTree(branches, species=str(data.get("species", "human")), seed=0,
+                      tree_id=str(data.get("tree_id") or path.stem))
+  except ValueError as e:
+    raise bad(str(e)) from None
   tree.link_children()
   return tree
 

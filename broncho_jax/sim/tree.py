@@ -13,6 +13,31 @@ from typing import Sequence
 
 import numpy as np
 
+# Plausibility bounds for any tree, procedural or imported. A lumen wider than this (a human trachea is ~9 mm
+# in radius, a pig's less) or a straight branch longer than a whole airway is a unit or data error, and would
+# otherwise reach the renderer and planner as a huge or infinite capsule.
+MAX_RADIUS_MM = 50.0
+MAX_BRANCH_LENGTH_MM = 400.0
+MAX_COORDINATE_MM = 10_000.0   # |x|, |y|, |z|: keeps every position far inside float32's range
+MAX_GENERATION = 64            # human airways branch ~23 times
+TREE_FORMAT = "broncho-airway-tree/1"
+
+
+def _is_int(value) -> bool:
+  # JSON true/false load as Python bools, which are ints; 3.9 is not an id.
+  return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value) -> bool:
+  return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _finite(value) -> bool:
+  try:
+    return bool(np.isfinite(float(value)))
+  except OverflowError:  # an integer too large for a float
+    return False
+
 
 @dataclasses.dataclass
 class Branch:
@@ -61,8 +86,21 @@ class AirwayTree:
         raise ValueError(f"branch {i} ({b.name}) has parent {b.parent} not before it (parents come first)")
       if b.parent < 0 and i != 0:
         raise ValueError(f"only branch 0 may be the root; branch {i} ({b.name}) has no parent")
+      if b.parent < -1:
+        raise ValueError(f"branch {i} ({b.name}) has parent {b.parent}: parents are branch ids, or -1 for the root")
       if b.radius_start <= 0 or b.radius_end <= 0:
         raise ValueError(f"branch {i} ({b.name}) has a non-positive radius")
+      for key in ("radius_start", "radius_end"):
+        r = getattr(b, key)
+        if not _finite(r) or not 0 < r <= MAX_RADIUS_MM:
+          raise ValueError(f"branch {i} ({b.name}): {key} {r!r} mm is outside (0, {MAX_RADIUS_MM:g}] mm")
+      for key in ("start", "end"):
+        p = np.asarray(getattr(b, key), np.float64)
+        if p.shape != (3,) or not np.all(np.isfinite(p)) or np.any(np.abs(p) > MAX_COORDINATE_MM):
+          raise ValueError(f"branch {i} ({b.name}): {key} must be 3 finite coordinates within "
+                           f"+-{MAX_COORDINATE_MM:g} mm, got {getattr(b, key)!r}")
+      if not 0 < b.length <= MAX_BRANCH_LENGTH_MM:
+        raise ValueError(f"branch {i} ({b.name}): length {b.length:g} mm is outside (0, {MAX_BRANCH_LENGTH_MM:g}] mm")
 
   @property
   def root(self) -> Branch:
@@ -131,7 +169,7 @@ class AirwayTree:
   # --- serialisation (a documented, pickle-free format) ---------------------------------------------
   def to_dict(self) -> dict:
     return {
-        "format": "broncho-airway-tree/1",
+        "format": TREE_FORMAT,
         "species": self.species, "seed": int(self.seed), "tree_id": self.tree_id,
         "branches": [
             {"id": b.id, "parent": b.parent, "generation": b.generation, "name": b.name, "lobe": b.lobe,
@@ -142,18 +180,53 @@ class AirwayTree:
     }
 
   @classmethod
-  def from_dict(cls, d: dict) -> "AirwayTree":
-    if d.get("format") != "broncho-airway-tree/1":
-      raise ValueError(f"not an airway tree file (format={d.get('format')!r}, expected 'broncho-airway-tree/1')")
+  def from_dict(cls, d: dict, where: str = "airway tree") -> "AirwayTree":
+    """The tree of a `to_dict` dict, checked strictly: every problem is a ValueError naming `where` (the file)
+    and the branch and field."""
+    if not isinstance(d, dict) or d.get("format") != TREE_FORMAT:
+      got = d.get("format") if isinstance(d, dict) else type(d).__name__
+      raise ValueError(f"{where}: not an airway tree file (format={got!r}, expected {TREE_FORMAT!r})")
+    raw = d.get("branches")
+    if not isinstance(raw, list) or not raw:
+      raise ValueError(f"{where}: 'branches' must be a non-empty list")
+    for key, ok, what in (("species", lambda v: isinstance(v, str), "a string"),
+                          ("seed", lambda v: _is_int(v) and 0 <= v < 2**31, "an integer in [0, 2**31)"),
+                          ("tree_id", lambda v: isinstance(v, str), "a string")):
+      if key in d and not ok(d[key]):
+        raise ValueError(f"{where}: {key!r} must be {what}, got {d[key]!r}")
     branches = []
-    for e in d["branches"]:
+    for k, e in enumerate(raw):
+      at = f"{where}: branch {k}"
+      if not isinstance(e, dict):
+        raise ValueError(f"{at}: must be a JSON object, got {type(e).__name__}")
+      missing = [key for key in ("id", "parent", "generation", "name", "start", "end", "radius_start", "radius_end")
+                 if key not in e]
+      if missing:
+        raise ValueError(f"{at}: missing {missing}")
+      for key in ("id", "parent", "generation"):
+        if not _is_int(e[key]):
+          raise ValueError(f"{at}: {key!r} must be an integer, got {e[key]!r}")
+      if not 0 <= e["generation"] <= MAX_GENERATION:
+        raise ValueError(f"{at}: 'generation' must be in [0, {MAX_GENERATION}], got {e['generation']}")
+      for key in ("start", "end"):
+        if not isinstance(e[key], list) or len(e[key]) != 3 or not all(_is_number(v) and _finite(v) for v in e[key]):
+          raise ValueError(f"{at}: {key!r} must be 3 finite numbers (mm), got {e[key]!r}")
+      for key in ("radius_start", "radius_end"):
+        r = e[key]
+        if not _is_number(r) or not _finite(r) or not 0 < r <= MAX_RADIUS_MM:
+          raise ValueError(f"{at}: {key!r} must be a finite radius in (0, {MAX_RADIUS_MM:g}] mm, got {r!r}")
+      for key in ("name", "lobe", "segment"):
+        if not isinstance(e.get(key, ""), str):
+          raise ValueError(f"{at}: {key!r} must be a string, got {e[key]!r}")
       branches.append(Branch(
-          id=int(e["id"]), parent=int(e["parent"]), generation=int(e["generation"]),
+          id=e["id"], parent=e["parent"], generation=e["generation"],
           start=np.asarray(e["start"], np.float64), end=np.asarray(e["end"], np.float64),
           radius_start=float(e["radius_start"]), radius_end=float(e["radius_end"]),
-          name=str(e["name"]), lobe=str(e.get("lobe", "")), segment=str(e.get("segment", ""))))
-    tree = cls(branches, species=d.get("species", "human"), seed=int(d.get("seed", 0)),
-               tree_id=d.get("tree_id", "tree"))
+          name=e["name"], lobe=e.get("lobe", ""), segment=e.get("segment", "")))
+    try:  # ids, parents (existing, before their children: no cycles), lengths and coordinates
+      tree = cls(branches, species=d.get("species", "human"), seed=d.get("seed", 0), tree_id=d.get("tree_id", "tree"))
+    except ValueError as e:
+      raise ValueError(f"{where}: {e}") from None
     tree.link_children()
     return tree
 
@@ -170,9 +243,10 @@ class AirwayTree:
 
   @classmethod
   def load_json(cls, path) -> "AirwayTree":
-    try:
-      with open(path) as f:
-        d = json.load(f)
-    except json.JSONDecodeError as e:
-      raise ValueError(f"{path}: malformed airway tree JSON ({e})") from e
-    return cls.from_dict(d)
+    with open(path, "rb") as f:
+      text = f.read()
+    try:  # ValueError covers bad UTF-8 and integers past Python's digit limit; RecursionError deep nesting
+      d = json.loads(text)
+    except (ValueError, RecursionError) as e:
+      raise ValueError(f"{path}: malformed airway tree JSON ({type(e).__name__}: {str(e)[:200]})") from None
+    return cls.from_dict(d, where=str(path))

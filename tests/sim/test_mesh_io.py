@@ -177,8 +177,25 @@ MALFORMED = {
     "radius": ({"edges": [{"nodes": [10, 11], "radii": [1.0, -2.0]}]}, "non-positive"),
     "no nodes": ({"nodes": []}, "non-empty"),
     "position": ({"nodes": [{"id": 0, "position": [0, 1]}]}, "position"),
-    "missing position": ({"nodes": [{"id": 10}]}, "KeyError"),
+    "missing position": ({"nodes": [{"id": 10}]}, "'position'"),
     "text radius": ({"edges": [{"nodes": [10, 11], "radii": ["wide", 2.0]}]}, "malformed"),
+    # Hostile values that used to escape as AttributeError, or be coerced (3.9 -> node 3, true -> 1.0 mm) or
+    # accepted (an infinite lumen) and reach the renderer.
+    "nodes not objects": ({"nodes": [1, 2, 3]}, "node 0 must be an object"),
+    "fractional node id": ({"nodes": [{"id": 0, "position": [0, 0, 0], "radius": 5.0},
+                                      {"id": 3.9, "position": [0, 0, -50], "radius": 5.0}],
+                            "edges": [{"nodes": [0, 3]}]}, r"node 1: 'id' must be an integer, got 3\.9"),
+    "fractional edge node": ({"edges": [{"nodes": [10.9, 11]}]}, "'nodes' must be integer node ids"),
+    "infinite radius": ({"edges": [{"nodes": [10, 11], "radii": [float("inf"), 2.0]}]}, "implausible radius inf"),
+    "huge radius": ({"edges": [{"nodes": [10, 11], "radii": [1e300, 2.0]}]}, "implausible radius 1e\\+300"),
+    "wide radius": ({"edges": [{"nodes": [10, 11], "radii": [51.0, 2.0]}]}, r"implausible radius 51\.0"),
+    "bool radius": ({"edges": [{"nodes": [10, 11], "radii": [True, 2.0]}]}, "malformed radius True"),
+    "radii not a list": ({"edges": [{"nodes": [10, 11], "radii": 5}]}, "'radii' must be a list"),
+    "edges not objects": ({"edges": [[10, 11]]}, "edge 0 must be an object"),
+    "far node": ({"nodes": [{"id": 0, "position": [0, 0, 0], "radius": 5.0},
+                            {"id": 1, "position": [0, 0, -1000], "radius": 5.0}], "edges": [{"nodes": [0, 1]}]},
+                 r"length 1000 mm is outside \(0, 400\] mm"),
+    "numeric name": ({"edges": [{"nodes": [10, 11], "name": 7}]}, "'name' must be a string"),
 }
 
 
@@ -211,3 +228,64 @@ def test_malformed_files(tmp_path):
   with pytest.raises(ValueError, match="suffix"):
     (tmp_path / "a.txt").write_text("{}")
     mi.load_centerline(tmp_path / "a.txt")
+
+
+def test_deeply_nested_json_is_a_value_error(tmp_path):
+  """Nesting past the recursion limit used to escape as RecursionError from both tree readers."""
+  for name, load in (("deep_cl.json", mi.load_centerline), ("deep_tree.json", AirwayTree.load_json)):
+    (tmp_path / name).write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(ValueError, match=f"{name}: malformed .*RecursionError"):
+      load(tmp_path / name)
+
+
+# --- the airway tree file (AirwayTree.save_json / load_json) ----------------------------------------------
+def _tree_file(path, edit):
+  data = ag.truncate_tree(ag.make_human_tree(0, max_depth=0), 2).to_dict()
+  edit(data)
+  path.write_text(json.dumps(data))
+  return path
+
+
+def _set(index: int, **fields):
+  return lambda d: d["branches"][index].update(fields)
+
+
+TREE_MALFORMED = {
+    "not an object": (lambda d: d.clear() or d.update(x=1), "not an airway tree file"),
+    "top-level list": (None, "not an airway tree file"),
+    "branches not objects": (lambda d: d.update(branches=[1, 2, 3]), "branch 0: must be a JSON object"),
+    "fractional id": (_set(2, id=2.9), r"branch 2: 'id' must be an integer, got 2\.9"),
+    "bool parent": (_set(2, parent=True), "branch 2: 'parent' must be an integer, got True"),
+    "infinite radius": (_set(2, radius_start=float("inf")), r"branch 2: 'radius_start' must be a finite radius"),
+    "huge radius": (_set(2, radius_end=1e300), r"branch 2: 'radius_end' must be a finite radius"),
+    "negative radius": (_set(2, radius_end=-1.0), r"branch 2: 'radius_end' must be a finite radius"),
+    "NaN start": (_set(2, start=[float("nan"), 0.0, 0.0]), "branch 2: 'start' must be 3 finite numbers"),
+    "missing radius": (lambda d: d["branches"][1].pop("radius_end"), r"branch 1: missing \['radius_end'\]"),
+    "parent after child": (_set(2, parent=5), "branch 2 .* has parent 5 not before it"),
+    "unknown root parent": (_set(0, parent=-7), "branch 0 .* has parent -7"),
+    "long branch": (_set(2, end=[0.0, 0.0, -5000.0]), r"branch 2 .*: length .* mm is outside \(0, 400\] mm"),
+    "text seed": (lambda d: d.update(seed="x"), "'seed' must be an integer"),
+    "huge int": (None, "malformed airway tree JSON"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TREE_MALFORMED))
+def test_malformed_tree_file_names_the_file_and_field(tmp_path, case):
+  edit, msg = TREE_MALFORMED[case]
+  path = tmp_path / "tree.json"
+  if case == "top-level list":
+    path.write_text("[1, 2, 3]")
+  elif case == "huge int":
+    path.write_text('{"format": "broncho-airway-tree/1", "seed": ' + "9" * 5000 + "}")
+  else:
+    _tree_file(path, edit)
+  with pytest.raises(ValueError, match=msg) as err:
+    AirwayTree.load_json(path)
+  assert str(err.value).startswith(str(path))
+
+
+def test_tree_file_round_trip(tmp_path):
+  tree = ag.make_human_tree(0, max_depth=1)
+  tree.save_json(tmp_path / "tree.json")
+  back = AirwayTree.load_json(tmp_path / "tree.json")
+  assert back.to_dict() == tree.to_dict() and [b.children for b in back.branches] == [b.children for b in tree.branches]
