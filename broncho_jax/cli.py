@@ -87,7 +87,7 @@ def _cmd_data(args) -> int:
     return 0
   from data_pipeline import build
   result = build.build(args.dataset, args.scale, args.data_dir, seed=args.seed, source=args.source,
-                       progress=not args.no_progress, keep_shards=args.keep_shards)
+                       progress=not args.no_progress, keep_shards=args.keep_shards, rebuild=args.rebuild)
   _emit(json.dumps(result))
   return 0
 
@@ -182,6 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
   d.add_argument("--seed", type=int, default=0)
   d.add_argument("--source", default=None, help="directory of recorded episodes (dataset 'user')")
   d.add_argument("--keep-shards", action="store_true", help="keep the generation shards after writing")
+  d.add_argument("--rebuild", action="store_true",
+                 help="delete the dataset (and its shards) and generate it again, e.g. after a generator change")
   d.add_argument("--no-progress", action="store_true")
   d_list = data_sub.add_parser("list", help="dataset names and their instance budgets at a scale")
   d_list.add_argument("--scale", type=float, default=1.0)

@@ -8,8 +8,10 @@ beside them fixes what they are (dataset, scale, seed, budgets, generator versio
 of another plan are never mixed in. Shards load with `allow_pickle=False`.
 Phase 2, writing: TFDS writes array_record from the shards into an `incomplete.*` directory and renames it
 when done, so a killed write leaves nothing that reads as a dataset; the rerun writes again from the
-shards. A complete dataset is returned as it is. Shards are deleted after a successful write unless
-`keep_shards`.
+shards. A complete dataset is reused only when its metadata records this generator version and the hash of the
+generator config it would be built with now (`config_hash`); otherwise the build stops with an error naming
+`--rebuild` (`rebuild=True`), which deletes the dataset and its shards and generates it anew. Shards are
+deleted after a successful write unless `keep_shards`.
 """
 from __future__ import annotations
 
@@ -33,6 +35,12 @@ from data_pipeline import builders, corpus, generate, recorded, schema, tfds_io
 GENERATOR_VERSION = "3"   # bump when generation changes what a shard of the same plan contains (2: keyframe subgoals,
                           # 3: keyframes right after a turn)
 _DEDUP_FIELDS = ("observation/goal",)  # consecutive steps share their subgoal's view: store each view once
+
+
+def config_hash(cfg: generate.GenConfig) -> str:
+  """A short hash of the generator settings (the dataset's `corpus.gen_config`): part of a built dataset's
+  identity, since the same plan flown with other settings makes other data."""
+  return hashlib.sha1(repr(cfg).encode()).hexdigest()[:12]
 
 
 def shard_episodes(spec: corpus.DatasetSpec, shard: corpus.Shard, cfg: generate.GenConfig) -> Iterator[dict]:
@@ -148,6 +156,25 @@ def _result(dataset: str, path: str, t0: float, reused: bool) -> dict[str, Any]:
           "instances_per_s": round(n / seconds, 2) if seconds > 0 and not reused else None, "reused": reused}
 
 
+def _check_reusable(path: str, dataset: str, cfg_hash: str) -> None:
+  """Refuses a complete dataset that another generator version or config built (it would be reused silently)."""
+  meta_file = os.path.join(path, "metadata.json")
+  try:
+    with open(meta_file) as f:
+      meta = json.load(f)
+  except (OSError, ValueError) as e:
+    raise ValueError(f"{path}: built dataset {dataset!r} has no readable metadata.json ({type(e).__name__}: {e}); "
+                     f"rerun with --rebuild (build(..., rebuild=True)) to regenerate it") from None
+  meta = meta if isinstance(meta, dict) else {}
+  stored = {"generator_version": meta.get("generator_version"), "config_hash": meta.get("config_hash")}
+  wanted = {"generator_version": GENERATOR_VERSION, "config_hash": cfg_hash}
+  if stored != wanted:
+    diff = ", ".join(f"{k} {stored[k]!r} (now {wanted[k]!r})" for k in wanted if stored[k] != wanted[k])
+    raise ValueError(f"{path}: dataset {dataset!r} was built by another generator or config: {diff}; rerun with "
+                     f"--rebuild (build(..., rebuild=True)) to delete and regenerate it, or build into another "
+                     f"--data-dir")
+
+
 def _generate_shards(dataset: str, spec: corpus.DatasetSpec, plan: list[corpus.Shard], shard_dir: str,
                      cfg: generate.GenConfig, progress: bool, header: dict) -> tuple[list[str], int]:
   os.makedirs(shard_dir, exist_ok=True)
@@ -181,32 +208,39 @@ def _generate_shards(dataset: str, spec: corpus.DatasetSpec, plan: list[corpus.S
 
 def build(dataset: str, scale: float = 0.05, data_dir: str = "data", *, seed: int = 0, source: str | None = None,
           shard_instances: int = corpus.SHARD_INSTANCES, progress: bool = True, keep_shards: bool = False,
-          cfg: generate.GenConfig = generate.GenConfig()) -> dict[str, Any]:
-  """Builds one dataset (or "all" generated ones); returns {instances, episodes, path, seconds, ...}."""
+          cfg: generate.GenConfig = generate.GenConfig(), rebuild: bool = False) -> dict[str, Any]:
+  """Builds one dataset (or "all" generated ones); returns {instances, episodes, path, seconds, ...}.
+
+  An existing complete dataset is reused when its generator version and config hash match; `rebuild`
+  deletes it (and its cached shards) and generates it again."""
   t0 = time.time()
   if not progress:
     import tensorflow_datasets as tfds
     tfds.disable_progress_bar()
   if dataset == "all":
     results = [build(name, scale, data_dir, seed=seed, shard_instances=shard_instances, progress=progress,
-                     keep_shards=keep_shards, cfg=cfg) for name in corpus.TRAINING + corpus.BENCHMARKS]
+                     keep_shards=keep_shards, cfg=cfg, rebuild=rebuild) for name in corpus.TRAINING + corpus.BENCHMARKS]
     return {"dataset": "all", "instances": sum(r["instances"] for r in results),
             "episodes": sum(r["episodes"] for r in results), "path": data_dir,
             "seconds": round(time.time() - t0, 2), "datasets": results}
   spec = corpus.spec(dataset)
   if spec.family == "user":
-    return build_user(source, data_dir)
+    return build_user(source, data_dir, rebuild=rebuild)
   builder_cls = builders.BUILDERS[spec.family]
   cfg = corpus.gen_config(dataset, cfg)
+  cfg_hash = config_hash(cfg)
   config_name = corpus.config_name(dataset, scale, seed)
   path = _dataset_dir(builder_cls, config_name, data_dir)
+  shard_dir = os.path.join(data_dir, "_shards", builder_cls.name, config_name)
+  if rebuild:  # the dataset and its cached shards: shards of the old generator must not be resumed from
+    shutil.rmtree(path, ignore_errors=True)
+    shutil.rmtree(shard_dir, ignore_errors=True)
   if os.path.exists(os.path.join(path, "dataset_info.json")):
+    _check_reusable(path, dataset, cfg_hash)
     return _result(dataset, path, t0, reused=True)
   plan = corpus.shard_plan(dataset, scale, seed, shard_instances)
   header = {"dataset": dataset, "scale": float(scale), "seed": int(seed), "generator_version": GENERATOR_VERSION,
-            "config_hash": hashlib.sha1(repr(cfg).encode()).hexdigest()[:12],
-            "shards": [dataclasses.asdict(s) for s in plan]}
-  shard_dir = os.path.join(data_dir, "_shards", builder_cls.name, config_name)
+            "config_hash": cfg_hash, "shards": [dataclasses.asdict(s) for s in plan]}
   paths, generated = _generate_shards(dataset, spec, plan, shard_dir, cfg, progress, header)
 
   def episodes():
@@ -215,7 +249,7 @@ def build(dataset: str, scale: float = 0.05, data_dir: str = "data", *, seed: in
 
   extra = {"dataset": dataset, "scale": float(scale), "seed": int(seed), "domain": spec.domain,
            "paper_instances": spec.paper_instances, "generator_version": GENERATOR_VERSION,
-           "tree_seeds": sorted({s.tree_seed for s in plan})}
+           "config_hash": cfg_hash, "tree_seeds": sorted({s.tree_seed for s in plan})}
   config = tfds_io.StepBuilderConfig(name=config_name, description=spec.description, episodes_fn=episodes,
                                      extra_metadata=extra)
   builder = _write(builder_cls, config, data_dir)
@@ -226,8 +260,10 @@ def build(dataset: str, scale: float = 0.05, data_dir: str = "data", *, seed: in
   return {**_result(dataset, builder.data_dir, t0, reused=False), "generated": generated}
 
 
-def build_user(source: str | None, data_dir: str, *, skip_incomplete: bool = False) -> dict[str, Any]:
-  """Builds the dataset of a directory of recorded episodes (docs/recorded_format.md)."""
+def build_user(source: str | None, data_dir: str, *, skip_incomplete: bool = False,
+               rebuild: bool = False) -> dict[str, Any]:
+  """Builds the dataset of a directory of recorded episodes (docs/recorded_format.md); `rebuild` writes it
+  again even when the same recordings were built before."""
   t0 = time.time()
   if not source:
     raise ValueError("the user dataset needs --source DIR (a directory of recorded episodes)")
@@ -237,6 +273,8 @@ def build_user(source: str | None, data_dir: str, *, skip_incomplete: bool = Fal
   config_name = f"{stem}-{recorded.fingerprint(source, skip_incomplete)}"  # new recordings: a new dataset
   builder_cls = builders.UserEpisodes
   path = _dataset_dir(builder_cls, config_name, data_dir)
+  if rebuild:
+    shutil.rmtree(path, ignore_errors=True)
   if os.path.exists(os.path.join(path, "dataset_info.json")):
     return _result("user", path, t0, reused=True)
   config = tfds_io.StepBuilderConfig(

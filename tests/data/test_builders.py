@@ -5,6 +5,7 @@ clear errors (file and index named) on corrupt shards and malformed recording di
 One module-scoped build serves most tests: compiles dominate (planner, rollouts, renderer, artifacts), so a
 small generation config (4 flights per batch, 32-frame render chunks) keeps every shape compiled once.
 """
+import functools
 import json
 import os
 
@@ -308,10 +309,74 @@ def test_hostile_recording_fields_name_file_and_field(tmp_path, case):
     build.build_user(str(tmp_path / "rec"), str(tmp_path / "out"))
 
 
-def test_cli_data_build_prints_json(built, capsys):
+def test_cli_data_build_prints_json(built, capsys, monkeypatch):
   data_dir, out = built
+  # The fixture built with the small CFG; a dataset is reused only under the config it was built with.
+  monkeypatch.setattr(build, "build", functools.partial(build.build, cfg=CFG))
   assert cli.main(["data", "build", "--dataset", "demos_exvivo", "--scale", str(SCALE), "--data-dir", data_dir,
                    "--no-progress"]) == 0
   result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
   assert result["reused"] and result["path"] == out["demos_exvivo"][0]["path"]
   assert result["instances"] == corpus.instances("demos_exvivo", SCALE) and result["episodes"] >= 1
+
+
+def _stamped_episodes(stamp: list[int]):
+  """A stand-in generator: one schema episode per shard whose frames carry `stamp[0]`, so a test can tell a
+  reused dataset from a regenerated one without flying (and compiling) the simulator."""
+  def shard_episodes(spec, shard, cfg):
+    t = shard.budget
+    first, last = np.zeros(t, bool), np.zeros(t, bool)
+    first[0], last[-1] = True, True
+    acc = np.zeros((t, A.NUM_ACTIONS), bool)
+    acc[:, A.Action.FORWARD] = True
+    img = np.full((t,) + schema.IMAGE_SHAPE, stamp[0], np.uint8)
+    yield {"observation/image": img, "observation/goal": img, "observation/pose": np.zeros((t, 7), np.float32),
+           "action": np.zeros(t, np.int64), "executed_action": np.zeros(t, np.int64), "acceptable": acc,
+           "is_first": first, "is_last": last, "generation": np.zeros(t, np.int64),
+           "subgoal_index": np.zeros(t, np.int64), "contact": np.zeros(t, bool), "domain": spec.domain,
+           "tree_id": "t", "target": "RB1", "trajectory_id": f"stamp{stamp[0]}/{shard.index}", "source": "test"}
+  return shard_episodes
+
+
+def test_dataset_of_another_generator_is_refused_until_rebuilt(tmp_path, monkeypatch, capsys):
+  stamp = [1]
+  monkeypatch.setattr(build, "shard_episodes", _stamped_episodes(stamp))
+  data_dir = str(tmp_path)
+  first = build.build("demos_phantom", SCALE, data_dir, progress=False, cfg=CFG)
+  meta_file = os.path.join(first["path"], "metadata.json")
+  with open(meta_file) as f:
+    meta = json.load(f)
+  assert meta["generator_version"] == build.GENERATOR_VERSION
+  assert meta["config_hash"] == build.config_hash(corpus.gen_config("demos_phantom", CFG))
+  stamp[0] = 2
+  assert build.build("demos_phantom", SCALE, data_dir, progress=False, cfg=CFG)["reused"]  # a match: reused
+
+  def stored(**changes):
+    with open(meta_file, "w") as f:
+      json.dump({**meta, **changes}, f)
+
+  for changes in ({"generator_version": "2"}, {"config_hash": "0123456789ab"}, {"config_hash": None}):
+    stored(**changes)
+    with pytest.raises(ValueError, match=r"built by another generator or config: .*--rebuild") as err:
+      build.build("demos_phantom", SCALE, data_dir, progress=False, cfg=CFG)
+    assert first["path"] in str(err.value) and next(iter(changes)) in str(err.value)
+  stored()
+  # Another generator config (what a changed default or another caller's settings are) is refused too.
+  with pytest.raises(ValueError, match="config_hash.*--rebuild"):
+    build.build("demos_phantom", SCALE, data_dir, progress=False, cfg=generate.GenConfig())
+  stored(generator_version="2")
+  with pytest.raises(ValueError, match="--rebuild"):
+    cli.main(["data", "build", "--dataset", "demos_phantom", "--scale", str(SCALE), "--data-dir", data_dir,
+              "--no-progress"])
+  assert cli.main(["data", "build", "--dataset", "demos_phantom", "--scale", str(SCALE), "--data-dir", data_dir,
+                   "--no-progress", "--rebuild"]) == 0
+  result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+  assert not result["reused"] and result["path"] == first["path"]
+  with open(meta_file) as f:
+    rebuilt = json.load(f)
+  assert rebuilt["generator_version"] == build.GENERATOR_VERSION
+  assert rebuilt["config_hash"] == build.config_hash(corpus.gen_config("demos_phantom"))  # the CLI's config
+  source, _ = tfds_io.open_step_dataset(result["path"])
+  assert (source[0]["observation"]["image"] == 2).all()  # regenerated, not the first build's frames
+  again = build.build("demos_phantom", SCALE, data_dir, progress=False, rebuild=True)
+  assert not again["reused"]
