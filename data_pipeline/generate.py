@@ -312,9 +312,10 @@ def _flown_episodes(domain: str, w: World, budget: int, seed: int, cfg: GenConfi
       for seg, n in segs:
         views = _goal_views(w, seg["plan"], goal_style, goal_params, seed, cfg.render_chunk)
         a = start + seg["start"]
+        # The copy shows the flight's own frames: it splits with its parent (sources.split_key), never across.
         yield _flight_episode(seg, n, frames[a:a + n], views, domain=domain, tree_id=w.tree.tree_id,
                               trajectory_id=f"{ep['trajectory_id']}/relabel-{seg['kind']}",
-                              source="expert_relabel")
+                              source="expert_relabel", parent_trajectory=ep["trajectory_id"])
       start += t
     batch += 1
 

@@ -6,7 +6,9 @@ plain index arithmetic over the episode table, with no episode ever decoded whol
 
 Splits are sequence-level: every step of a trajectory (the episode table's `trajectory_id`, which groups
 e.g. the expert flight and its perturbed re-flights to one target) lands on the same side, decided by a
-stable hash. A per-step split would leak near-duplicate frames from train into validation.
+stable hash. A per-step split would leak near-duplicate frames from train into validation. A goal-relabelled
+copy of a flight (relabel.py) has its own trajectory id but the flight's very frames, so it splits by its
+`parent_trajectory` (`split_key`): every copy lands on its parent's side.
 
 Records are read as raw tf.Example bytes and only the fields an example needs are parsed; PNGs are decoded
 here with OpenCV (an example needs the goal of one step only), so a corrupt record surfaces as our own error
@@ -40,6 +42,26 @@ def trajectory_in_val(trajectory_id: str, val_fraction: float, salt: str = "") -
   return int.from_bytes(digest[:8], "big") / 2.0**64 < val_fraction
 
 
+_RELABEL_SUFFIX = "/relabel-"
+
+
+def split_key(row: dict) -> str:
+  """The identity an episode-table row is split by: its parent flight's trajectory for a relabelled copy,
+  else its own trajectory id."""
+  parent = row.get("parent_trajectory")
+  if parent:
+    return _text(parent)
+  trajectory = _text(row["trajectory_id"])
+  # Tables written before copies carried `parent_trajectory`: their ids are "<parent>/relabel-<kind>".
+  if _text(row.get("source", "")) == "expert_relabel" and _RELABEL_SUFFIX in trajectory:
+    return trajectory.rsplit(_RELABEL_SUFFIX, 1)[0]
+  return trajectory
+
+
+def _text(value) -> str:
+  return value.decode() if isinstance(value, bytes) else str(value)
+
+
 def split_episodes(table: Sequence[dict], split: str, val_fraction: float, salt: str = "") -> list[dict]:
   """The rows of the episode table on one side of the trajectory split ("all" keeps every row)."""
   if split not in SPLITS:
@@ -49,7 +71,7 @@ def split_episodes(table: Sequence[dict], split: str, val_fraction: float, salt:
   if split == "all":
     return list(table)
   want_val = split == "val"
-  return [r for r in table if trajectory_in_val(str(r["trajectory_id"]), val_fraction, salt) == want_val]
+  return [r for r in table if trajectory_in_val(split_key(r), val_fraction, salt) == want_val]
 
 
 def decode_png(data: bytes) -> np.ndarray:

@@ -19,6 +19,10 @@ import tensorflow_datasets as tfds
 
 from data_pipeline import schema
 
+# Optional per-episode strings copied into the episode table (not into the records) when an episode has them:
+# `parent_trajectory`, the flight a relabelled copy was made from, which the train/val split follows.
+OPTIONAL_EPISODE_META = ("parent_trajectory",)
+
 
 def encode_png(image_rgb: np.ndarray) -> bytes:
   ok, buf = cv2.imencode(".png", np.ascontiguousarray(image_rgb[..., ::-1]))  # OpenCV wants BGR
@@ -89,7 +93,8 @@ class StepDatasetBuilder(tfds.core.GeneratorBasedBuilder, skip_registration=True
         yield record + n, rec
         n += 1
       table.append({"episode_id": episode_id, "start": record, "length": n,
-                    **{k: ep[k] for k in schema.EPISODE_META_FIELDS}})
+                    **{k: ep[k] for k in schema.EPISODE_META_FIELDS},
+                    **{k: str(ep[k]) for k in OPTIONAL_EPISODE_META if k in ep}})
       record += n
     self.info.metadata["episodes"] = table
     self.info.metadata["schema_version"] = schema.SCHEMA_VERSION

@@ -5,12 +5,13 @@
 - a segment toward another target lies on that target's route, carries that target's subgoals (never the
   flown ones, but for its first context state) and disagrees with the flown labels where the routes part;
 - a next-goal segment is labelled toward the subgoal after the flown one;
-- generation with relabelling keeps the budget exact and reuses the flight's frames.
+- generation with relabelling keeps the budget exact and reuses the flight's frames;
+- a built relabel dataset splits every copy to its parent flight's side of train/val (they share frames).
 """
 import numpy as np
 import pytest
 
-from data_pipeline import generate, relabel
+from data_pipeline import build, generate, relabel, sources
 
 CFG = generate.GenConfig(flights_per_batch=4, max_steps=400, render_chunk=32)
 TREE = 1   # a training phantom
@@ -81,3 +82,35 @@ def test_generation_with_relabelling_keeps_the_budget_and_reuses_frames():
     n = len(e["action"])
     np.testing.assert_array_equal(parent["observation/image"][first:first + n], e["observation/image"])
     assert e["is_first"][0] and e["is_last"][-1]
+
+
+def test_relabelled_copies_split_with_their_parent_flight(tmp_path):
+  """Copies carry their own trajectory id but the flight's very frames: split by their own id, about one in
+  five landed on the other side of their parent and put training frames into `val`."""
+  # 255 instances: one 256-instance shard (one training phantom), a flight and its copies, then the next flight.
+  result = build.build("demos_phantoms_relabel", 0.089, str(tmp_path), progress=False, cfg=CFG)
+  table = sources.StepSource(result["path"]).episodes
+  copies = [r for r in table if r["source"] == "expert_relabel"]
+  assert copies
+
+  def same_side(rows, val_fraction, salt):
+    val = {r["episode_id"] for r in sources.split_episodes(rows, "val", val_fraction, salt)}
+    train = {r["episode_id"] for r in sources.split_episodes(rows, "train", val_fraction, salt)}
+    assert val.isdisjoint(train) and len(val | train) == len(rows)
+    by_id = {r["trajectory_id"]: r["episode_id"] for r in rows}
+    return [(c["episode_id"] in val) == (by_id[c["trajectory_id"].rsplit("/relabel-", 1)[0]] in val) for c in
+            [r for r in rows if r["source"] == "expert_relabel"]]
+
+  for salt in [str(k) for k in range(16)]:
+    assert all(same_side(table, 0.5, salt)), salt
+  flown = {r["trajectory_id"] for r in table if r["source"] != "expert_relabel"}
+  assert all(r["parent_trajectory"] in flown for r in copies)
+  # Through the training sources too, on both sides of one split.
+  for split in ("train", "val"):
+    ids = {r["trajectory_id"] for r in sources.StepSource(result["path"], split=split, val_fraction=0.5,
+                                                          split_salt="3").episodes}
+    assert all((c["trajectory_id"] in ids) == (c["parent_trajectory"] in ids) for c in copies)
+  # A table written before copies carried `parent_trajectory` splits them by their "<parent>/relabel-" id.
+  legacy = [{k: v for k, v in r.items() if k != "parent_trajectory"} for r in table]
+  for salt in [str(k) for k in range(16)]:
+    assert all(same_side(legacy, 0.5, salt)), salt
