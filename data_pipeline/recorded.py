@@ -88,8 +88,22 @@ class EpisodeWriter:
     act = int(A.parse_action(action))
     executed = act if executed_action is None else int(A.parse_action(executed_action))
     mask = _acceptable_mask(act, acceptable, where)
-    if pose is not None and np.asarray(pose).shape != (7,):
-      raise ValueError(f"{where}: pose must be 7 numbers (position mm, quaternion w x y z)")
+    if pose is not None:
+      pose = np.asarray(pose, np.float64)
+      if pose.shape != (7,):
+        raise ValueError(f"{where}: pose must be 7 numbers (position mm, quaternion w x y z)")
+      if np.isnan(pose).all():  # an unknown pose (as read back from a recording): the format writes null
+        pose = None
+      elif not np.isfinite(pose).all():
+        raise ValueError(f"{where}: pose must be finite (or None when unknown), got {pose.tolist()}")
+    # The reader's ranges, checked here so that the writer never records a step the reader refuses.
+    subgoal_index, generation = int(subgoal_index), int(generation)
+    if not 0 <= subgoal_index <= _MAX_INT:
+      raise ValueError(f"{where}: subgoal_index must be in [0, {_MAX_INT}], got {subgoal_index}")
+    if not -1 <= generation <= _MAX_INT:
+      raise ValueError(f"{where}: generation must be in [-1, {_MAX_INT}] (-1: unknown), got {generation}")
+    if time_s is not None and _finite_float(time_s) is None:
+      raise ValueError(f"{where}: time_s must be finite (or None), got {time_s!r}")
     frame = os.path.join(FRAMES_DIR, f"{t:06d}.png")
     _write_png(os.path.join(self.path, frame), _to_uint8_rgb(image, where))
     goal_u8 = _to_uint8_rgb(goal, where)
@@ -100,8 +114,8 @@ class EpisodeWriter:
     line = {"t": t, "image": frame, "goal": self._goals[digest], "action": A.Action(act).name.lower(),
             "executed_action": A.Action(executed).name.lower(),
             "acceptable": [a.name.lower() for a in A.Action if mask[a]],
-            "pose": None if pose is None else [float(v) for v in np.asarray(pose, np.float64)],
-            "subgoal_index": int(subgoal_index), "generation": int(generation), "contact": bool(contact),
+            "pose": None if pose is None else [float(v) for v in pose],
+            "subgoal_index": subgoal_index, "generation": generation, "contact": bool(contact),
             "time_s": None if time_s is None else float(time_s)}
     self._steps.write(json.dumps(line) + "\n")
     self._steps.flush()

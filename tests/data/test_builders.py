@@ -300,6 +300,23 @@ HOSTILE_RECORDINGS = {
 }
 
 
+def test_unknown_poses_round_trip_and_the_writer_refuses_what_the_reader_would(tmp_path):
+  img = np.zeros((64, 85, 3), np.uint8)
+  with recorded.EpisodeWriter(str(tmp_path), "ep000", domain="phantom") as w:
+    w.add_step(img, img, "forward", pose=np.full(7, np.nan))  # unknown, as a recording reads back: null
+    w.add_step(img, img, "forward", pose=[1, 2, 3, 1, 0, 0, 0], generation=np.int64(2))
+    for bad in ({"pose": [np.inf, 0, 0, 1, 0, 0, 0]}, {"generation": -2}, {"subgoal_index": -1},
+                {"time_s": float("nan")}):
+      with pytest.raises(ValueError, match=next(iter(bad))):
+        w.add_step(img, img, "forward", **bad)
+  ep = recorded.read_episode(str(tmp_path / "ep000"))
+  recorded.write_episode(str(tmp_path / "copy"), "ep000", ep)
+  back = recorded.read_episode(str(tmp_path / "copy" / "ep000"))
+  assert np.isnan(back["observation/pose"][0]).all()
+  np.testing.assert_array_equal(back["observation/pose"][1], [1, 2, 3, 1, 0, 0, 0])
+  assert list(back["generation"]) == [-1, 2]
+
+
 @pytest.mark.parametrize("case", sorted(HOSTILE_RECORDINGS))
 def test_hostile_recording_fields_name_file_and_field(tmp_path, case):
   mutate, message = HOSTILE_RECORDINGS[case]
