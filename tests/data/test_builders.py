@@ -5,6 +5,7 @@ clear errors (file and index named) on corrupt shards and malformed recording di
 One module-scoped build serves most tests: compiles dominate (planner, rollouts, renderer, artifacts), so a
 small generation config (4 flights per batch, 32-frame render chunks) keeps every shape compiled once.
 """
+import functools
 import json
 import os
 
@@ -221,10 +222,179 @@ def test_malformed_recording_names_file_and_step(tmp_path, case, message):
     build.build_user(str(tmp_path / "rec"), str(tmp_path / "out"))
 
 
-def test_cli_data_build_prints_json(built, capsys):
+def _edit_step(ep_dir: str, line: int, **changes) -> None:
+  _edit_line(os.path.join(ep_dir, recorded.STEPS_FILE), line, **changes)
+
+
+def _write_file(path: str, data: bytes, mode: str = "wb") -> None:
+  with open(path, mode) as f:
+    f.write(data)
+
+
+def _edit_meta(ep_dir: str, **changes) -> None:
+  path = os.path.join(ep_dir, recorded.EPISODE_FILE)
+  with open(path) as f:
+    meta = json.load(f)
+  meta.update(changes)
+  with open(path, "w") as f:
+    json.dump(meta, f)
+
+
+def _replace_line(path: str, line: int, text: str) -> None:
+  with open(path) as f:
+    lines = f.read().splitlines()
+  lines[line] = text
+  with open(path, "w") as f:
+    f.write("\n".join(lines) + "\n")
+
+
+def _outside_png(ep_dir: str) -> str:
+  """A readable PNG next to the recording root: outside the episode directory."""
+  path = os.path.join(os.path.dirname(os.path.dirname(ep_dir)), "outside.png")
+  recorded._write_png(path, np.full((64, 85, 3), 7, np.uint8))
+  return path
+
+
+def _symlinked_frame(ep_dir: str) -> None:
+  os.symlink(_outside_png(ep_dir), os.path.join(ep_dir, "frames", "link.png"))
+  _edit_line(os.path.join(ep_dir, recorded.STEPS_FILE), 1, image="frames/link.png")
+
+
+_LINE2 = r"steps\.jsonl line 2 \(step 1\): "
+# Hostile or mistyped fields: each must be a ValueError naming the file and the field (none may be accepted by
+# truthiness or int() coercion, read a file outside the episode, or escape as TypeError/RecursionError/...).
+HOSTILE_RECORDINGS = {
+    "contact string": (lambda d: _edit_step(d, 1, contact="false"), _LINE2 + "'contact' must be true or false"),
+    "contact int": (lambda d: _edit_step(d, 1, contact=1), _LINE2 + "'contact' must be true or false"),
+    "num_steps bool": (lambda d: _edit_meta(d, num_steps=True), r"episode\.json: 'num_steps' must be a positive"),
+    "version bool": (lambda d: _edit_meta(d, version=True), r"episode\.json: 'version'"),
+    "trajectory_id empty": (lambda d: _edit_meta(d, trajectory_id=""), r"episode\.json: 'trajectory_id'"),
+    "extra list": (lambda d: _edit_meta(d, extra=[1]), r"episode\.json: 'extra' must be a JSON object"),
+    "deep episode.json": (lambda d: _write_file(os.path.join(d, recorded.EPISODE_FILE), b"[" * 100_000),
+                          r"episode\.json: not valid JSON"),
+    "t bool": (lambda d: _edit_step(d, 1, t=True), _LINE2 + "'t': step index True"),
+    "t float": (lambda d: _edit_step(d, 1, t=1.0), _LINE2 + "'t': step index 1.0"),
+    "image traversal": (lambda d: _edit_step(d, 1, image=os.path.relpath(_outside_png(d), d)),
+                        _LINE2 + "'image' path .* resolves outside the episode directory"),
+    "image absolute": (lambda d: _edit_step(d, 1, image=_outside_png(d)), _LINE2 + "'image' is an absolute path"),
+    "goal absolute": (lambda d: _edit_step(d, 2, goal=_outside_png(d)),
+                      r"steps\.jsonl line 3 \(step 2\): 'goal' is an absolute path"),
+    "image symlink": (_symlinked_frame, _LINE2 + "'image' path 'frames/link.png' resolves outside"),
+    "image null": (lambda d: _edit_step(d, 1, image=None), _LINE2 + "'image' must be a non-empty string"),
+    "image number": (lambda d: _edit_step(d, 1, image=3), _LINE2 + "'image' must be a non-empty string"),
+    "goal list": (lambda d: _edit_step(d, 1, goal=["goals/000000.png"]), _LINE2 + "'goal' must be a non-empty"),
+    "executed float": (lambda d: _edit_step(d, 1, executed_action=2.5), _LINE2 + "'executed_action': unknown"),
+    "pose object": (lambda d: _edit_step(d, 1, pose={"x": 1}), _LINE2 + "'pose' must be 7 numbers"),
+    "pose bools": (lambda d: _edit_step(d, 1, pose=[True] * 7), _LINE2 + "'pose' must be 7 numbers"),
+    "pose NaN": (lambda d: _edit_step(d, 1, pose=[float("nan")] * 7), _LINE2 + "'pose' must be finite"),
+    "pose past float32": (lambda d: _edit_step(d, 1, pose=[0, 0, 0, 1, 0, 0, 1e300]), _LINE2 + "'pose' must be finite"),
+    "subgoal huge": (lambda d: _edit_step(d, 1, subgoal_index=10**30), _LINE2 + "'subgoal_index' must be an integer"),
+    "generation below -1": (lambda d: _edit_step(d, 1, generation=-5), _LINE2 + "'generation' must be an integer"),
+    "time_s NaN": (lambda d: _edit_step(d, 1, time_s=float("nan")), _LINE2 + "'time_s' must be a finite number"),
+    "time_s text": (lambda d: _edit_step(d, 1, time_s="soon"), _LINE2 + "'time_s' must be a finite number"),
+    "deep step": (lambda d: _replace_line(os.path.join(d, recorded.STEPS_FILE), 1, "[" * 100_000 + "]" * 100_000),
+                  _LINE2 + "not valid JSON"),
+    "5000-digit int": (lambda d: _replace_line(os.path.join(d, recorded.STEPS_FILE), 1, '{"t": ' + "9" * 5000 + "}"),
+                       _LINE2 + "not valid JSON"),
+    "not utf-8": (lambda d: _write_file(os.path.join(d, recorded.STEPS_FILE), b"\xff\xfe\n", "ab"),
+                  r"steps\.jsonl: unreadable"),
+}
+
+
+def test_unknown_poses_round_trip_and_the_writer_refuses_what_the_reader_would(tmp_path):
+  img = np.zeros((64, 85, 3), np.uint8)
+  with recorded.EpisodeWriter(str(tmp_path), "ep000", domain="phantom") as w:
+    w.add_step(img, img, "forward", pose=np.full(7, np.nan))  # unknown, as a recording reads back: null
+    w.add_step(img, img, "forward", pose=[1, 2, 3, 1, 0, 0, 0], generation=np.int64(2))
+    for bad in ({"pose": [np.inf, 0, 0, 1, 0, 0, 0]}, {"generation": -2}, {"subgoal_index": -1},
+                {"time_s": float("nan")}):
+      with pytest.raises(ValueError, match=next(iter(bad))):
+        w.add_step(img, img, "forward", **bad)
+  ep = recorded.read_episode(str(tmp_path / "ep000"))
+  recorded.write_episode(str(tmp_path / "copy"), "ep000", ep)
+  back = recorded.read_episode(str(tmp_path / "copy" / "ep000"))
+  assert np.isnan(back["observation/pose"][0]).all()
+  np.testing.assert_array_equal(back["observation/pose"][1], [1, 2, 3, 1, 0, 0, 0])
+  assert list(back["generation"]) == [-1, 2]
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE_RECORDINGS))
+def test_hostile_recording_fields_name_file_and_field(tmp_path, case):
+  mutate, message = HOSTILE_RECORDINGS[case]
+  ep_dir = _one_step_recording(tmp_path / "rec")
+  mutate(ep_dir)
+  with pytest.raises(ValueError, match=message):
+    build.build_user(str(tmp_path / "rec"), str(tmp_path / "out"))
+
+
+def test_cli_data_build_prints_json(built, capsys, monkeypatch):
   data_dir, out = built
+  # The fixture built with the small CFG; a dataset is reused only under the config it was built with.
+  monkeypatch.setattr(build, "build", functools.partial(build.build, cfg=CFG))
   assert cli.main(["data", "build", "--dataset", "demos_exvivo", "--scale", str(SCALE), "--data-dir", data_dir,
                    "--no-progress"]) == 0
   result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
   assert result["reused"] and result["path"] == out["demos_exvivo"][0]["path"]
   assert result["instances"] == corpus.instances("demos_exvivo", SCALE) and result["episodes"] >= 1
+
+
+def _stamped_episodes(stamp: list[int]):
+  """A stand-in generator: one schema episode per shard whose frames carry `stamp[0]`, so a test can tell a
+  reused dataset from a regenerated one without flying (and compiling) the simulator."""
+  def shard_episodes(spec, shard, cfg):
+    t = shard.budget
+    first, last = np.zeros(t, bool), np.zeros(t, bool)
+    first[0], last[-1] = True, True
+    acc = np.zeros((t, A.NUM_ACTIONS), bool)
+    acc[:, A.Action.FORWARD] = True
+    img = np.full((t,) + schema.IMAGE_SHAPE, stamp[0], np.uint8)
+    yield {"observation/image": img, "observation/goal": img, "observation/pose": np.zeros((t, 7), np.float32),
+           "action": np.zeros(t, np.int64), "executed_action": np.zeros(t, np.int64), "acceptable": acc,
+           "is_first": first, "is_last": last, "generation": np.zeros(t, np.int64),
+           "subgoal_index": np.zeros(t, np.int64), "contact": np.zeros(t, bool), "domain": spec.domain,
+           "tree_id": "t", "target": "RB1", "trajectory_id": f"stamp{stamp[0]}/{shard.index}", "source": "test"}
+  return shard_episodes
+
+
+def test_dataset_of_another_generator_is_refused_until_rebuilt(tmp_path, monkeypatch, capsys):
+  stamp = [1]
+  monkeypatch.setattr(build, "shard_episodes", _stamped_episodes(stamp))
+  data_dir = str(tmp_path)
+  first = build.build("demos_phantom", SCALE, data_dir, progress=False, cfg=CFG)
+  meta_file = os.path.join(first["path"], "metadata.json")
+  with open(meta_file) as f:
+    meta = json.load(f)
+  assert meta["generator_version"] == build.GENERATOR_VERSION
+  assert meta["config_hash"] == build.config_hash(corpus.gen_config("demos_phantom", CFG))
+  stamp[0] = 2
+  assert build.build("demos_phantom", SCALE, data_dir, progress=False, cfg=CFG)["reused"]  # a match: reused
+
+  def stored(**changes):
+    with open(meta_file, "w") as f:
+      json.dump({**meta, **changes}, f)
+
+  for changes in ({"generator_version": "2"}, {"config_hash": "0123456789ab"}, {"config_hash": None}):
+    stored(**changes)
+    with pytest.raises(ValueError, match=r"built by another generator or config: .*--rebuild") as err:
+      build.build("demos_phantom", SCALE, data_dir, progress=False, cfg=CFG)
+    assert first["path"] in str(err.value) and next(iter(changes)) in str(err.value)
+  stored()
+  # Another generator config (what a changed default or another caller's settings are) is refused too.
+  with pytest.raises(ValueError, match="config_hash.*--rebuild"):
+    build.build("demos_phantom", SCALE, data_dir, progress=False, cfg=generate.GenConfig())
+  stored(generator_version="2")
+  with pytest.raises(ValueError, match="--rebuild"):
+    cli.main(["data", "build", "--dataset", "demos_phantom", "--scale", str(SCALE), "--data-dir", data_dir,
+              "--no-progress"])
+  assert cli.main(["data", "build", "--dataset", "demos_phantom", "--scale", str(SCALE), "--data-dir", data_dir,
+                   "--no-progress", "--rebuild"]) == 0
+  result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+  assert not result["reused"] and result["path"] == first["path"]
+  with open(meta_file) as f:
+    rebuilt = json.load(f)
+  assert rebuilt["generator_version"] == build.GENERATOR_VERSION
+  assert rebuilt["config_hash"] == build.config_hash(corpus.gen_config("demos_phantom"))  # the CLI's config
+  source, _ = tfds_io.open_step_dataset(result["path"])
+  assert (source[0]["observation"]["image"] == 2).all()  # regenerated, not the first build's frames
+  again = build.build("demos_phantom", SCALE, data_dir, progress=False, rebuild=True)
+  assert not again["reused"]
