@@ -34,8 +34,8 @@ from broncho_jax.formats import recorded
 from broncho_jax.configs.datasets import dataset_path  # noqa: F401  (re-exported)
 from data_pipeline import builders, corpus, generate, schema, tfds_io
 
-GENERATOR_VERSION = "3"   # bump when generation changes what a shard of the same plan contains (2: keyframe subgoals,
-                          # 3: keyframes right after a turn)
+GENERATOR_VERSION = "4"   # bump when generation changes what a shard of the same plan contains (2: keyframe subgoals,
+                          # 3: keyframes right after a turn, 4: labels that keep the tip off the wall)
 _DEDUP_FIELDS = ("observation/goal",)  # consecutive steps share their subgoal's view: store each view once
 
 
@@ -49,6 +49,12 @@ def shard_episodes(spec: corpus.DatasetSpec, shard: corpus.Shard, cfg: generate.
   """The generator of one shard's episodes."""
   if spec.family == "exploration":
     return generate.exploration_triplets(shard.budget, seed=shard.seed, cfg=cfg)
+  if cfg.branch_pairs:
+    from data_pipeline import branch_contrast
+    w = generate.world(generate._species(spec.domain), shard.tree_seed, cfg.env)
+    return branch_contrast.contrast_episodes(spec.domain, w, shard.budget, shard.seed, cfg,
+                                             source="branch_pairs", epsilon=cfg.benchmark_epsilon
+                                             if spec.family == "benchmark" else None)
   if spec.family == "benchmark":
     return generate.benchmark_pairs(spec.config, shard.budget, seed=shard.seed, tree_seed=shard.tree_seed, cfg=cfg)
   if spec.config == "realgoal":

@@ -72,6 +72,8 @@ class GenConfig:
   # budget and reuse the flight's frames. 0 keeps the generator's original output.
   relabel_next_goal: float = 0.0
   relabel_other_targets: int = 0
+  # Branch-contrast pairs (branch_contrast.py) instead of flights: 1 makes the dataset pairs only.
+  branch_pairs: int = 0
   explore_steps: int = 48
   explore_tilt_deg: float = 20.0
   artifact_hold_steps: int = 6          # mucus/bubbles/blood stay put this many steps, then move
@@ -97,7 +99,8 @@ def phantom_family_seed(shard_index: int) -> int:
 
 
 def eval_tree_seed(benchmark: str, shard_index: int) -> int:
-  seeds = EVAL_TREE_SEEDS[{"phantom_heldout": "phantom", "invivo_heldout": "invivo"}[benchmark]]
+  seeds = EVAL_TREE_SEEDS[{"phantom_heldout": "phantom", "invivo_heldout": "invivo",
+                           "branches_heldout": "phantom"}[benchmark]]
   return seeds[shard_index % len(seeds)]
 
 
@@ -281,7 +284,7 @@ def _flown_episodes(domain: str, w: World, budget: int, seed: int, cfg: GenConfi
       if cfg.relabel_next_goal > 0 or cfg.relabel_other_targets > 0:
         for seg in relabel.flight_relabels(w.plans, f, take, rng, next_goal=cfg.relabel_next_goal,
                                            other_targets=cfg.relabel_other_targets, pad_to=cfg.max_steps,
-                                           ocfg=cfg.env.oracle):
+                                           ocfg=cfg.env.oracle, scene=w.scene):
           n = min(len(seg["action"]), remaining)
           if n > 0:
             segments.append((seg, n))

@@ -32,12 +32,13 @@ from broncho_jax.sim import planner, rollouts
 SAME_SUBGOAL_MM = 0.5
 
 
-def _labels(plan: planner.Plan, flight: dict[str, Any], take: int, fixed_goal: np.ndarray, pad_to: int, ocfg):
+def _labels(plan: planner.Plan, flight: dict[str, Any], take: int, fixed_goal: np.ndarray, pad_to: int, ocfg,
+            scene=None):
   """The relabel scan over the first `take` states of a flight, padded to `pad_to` (one compile)."""
   idx = np.minimum(np.arange(pad_to), take - 1)
   fixed = np.concatenate([fixed_goal[:take], np.full(pad_to - take, -1, np.int64)])
   rec = rollouts.relabel_expert(plan.path, np.asarray(plan.subgoal_s, np.float32), np.int32(plan.num_subgoals),
-                                flight["position"][idx], flight["rotation"][idx], fixed, ocfg=ocfg)
+                                flight["position"][idx], flight["rotation"][idx], fixed, ocfg=ocfg, scene=scene)
   return {k: np.asarray(v)[:take] for k, v in rec.items()}
 
 
@@ -52,25 +53,25 @@ def _segment(kind: str, flight: dict[str, Any], plan: planner.Plan, labels: dict
           "subgoal": labels["goal"][cut], "generation": labels["generation"][cut]}
 
 
-def next_goal_segment(flight: dict[str, Any], take: int, pad_to: int, ocfg) -> dict[str, Any] | None:
+def next_goal_segment(flight: dict[str, Any], take: int, pad_to: int, ocfg, scene=None) -> dict[str, Any] | None:
   """The flight's states before its last subgoal, each labelled toward the subgoal after its own."""
   plan = flight["plan"]
   sub = np.asarray(flight["subgoal"][:take], np.int64)
   stop = int(np.searchsorted(sub, plan.num_subgoals - 1))   # subgoal indices never decrease along a flight
   if stop == 0:
     return None
-  labels = _labels(plan, flight, stop, sub + 1, pad_to, ocfg)
+  labels = _labels(plan, flight, stop, sub + 1, pad_to, ocfg, scene)
   return _segment("next", flight, plan, labels, 0, stop)
 
 
 def other_target_segment(flight: dict[str, Any], take: int, other: planner.Plan, pad_to: int,
-                         ocfg) -> dict[str, Any] | None:
+                         ocfg, scene=None) -> dict[str, Any] | None:
   """The flight's states on `other`'s route, labelled toward `other`'s subgoals, from where its goal differs."""
   on_route = np.isin(np.asarray(flight["branch"][:take]), list(other.route))
   stop = take if on_route.all() else int(np.argmin(on_route))   # the first state off the other route
   if stop < 2:
     return None
-  labels = _labels(other, flight, stop, np.full(stop, -1, np.int64), pad_to, ocfg)
+  labels = _labels(other, flight, stop, np.full(stop, -1, np.int64), pad_to, ocfg, scene)
   own = flight["plan"].subgoal_positions[np.asarray(flight["subgoal"][:stop], np.int64)]
   theirs = other.subgoal_positions[labels["goal"]]
   differs = np.linalg.norm(own - theirs, axis=-1) > SAME_SUBGOAL_MM
@@ -81,18 +82,19 @@ def other_target_segment(flight: dict[str, Any], take: int, other: planner.Plan,
 
 
 def flight_relabels(plans: dict[str, planner.Plan], flight: dict[str, Any], take: int, rng: np.random.Generator,
-                    *, next_goal: float, other_targets: int, pad_to: int, ocfg) -> list[dict[str, Any]]:
+                    *, next_goal: float, other_targets: int, pad_to: int, ocfg, scene=None) -> list[dict[str, Any]]:
   """Relabelled segments of one flight (its first `take` states): a next-goal segment with probability
-  `next_goal`, and one segment toward each of `other_targets` other targets drawn from `plans`."""
+  `next_goal`, and one segment toward each of `other_targets` other targets drawn from `plans`. With the
+  `scene` the labels keep the tip off the wall as the flights' own labels do (oracle.wall_guard)."""
   out = []
   if next_goal > 0 and rng.random() < next_goal:
-    seg = next_goal_segment(flight, take, pad_to, ocfg)
+    seg = next_goal_segment(flight, take, pad_to, ocfg, scene)
     if seg is not None:
       out.append(seg)
   others = [t for t in sorted(plans) if t != flight["plan"].target]
   if other_targets > 0 and others:
     for t in rng.choice(others, size=min(other_targets, len(others)), replace=False):
-      seg = other_target_segment(flight, take, plans[str(t)], pad_to, ocfg)
+      seg = other_target_segment(flight, take, plans[str(t)], pad_to, ocfg, scene)
       if seg is not None:
         out.append(seg)
   return out

@@ -5,9 +5,11 @@
   broncho train --config experiments/reactive.py:small --workdir runs/reactive_small
 
 Variants (the argument before any comma): `paper` (ViNT-sized, the paper's recipe, accelerator scale),
-`small` (CPU demos), `tiny` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask, corpus
-(phantom | phantoms | phantoms_recovery | phantoms_relabel) and bench_scale (e.g. `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`). Everything else is overridden
-with `--config.section.key=value` (lists as JSON).
+`small` (CPU demos), `tiny` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask,
+corpus (phantom | phantoms | phantoms_recovery | phantoms_relabel | phantoms_branches), bench_scale, and
+branches=1 (adds the branch-choice eval on benchmark_branches_heldout), e.g.
+`experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`. Everything else is overridden with
+`--config.section.key=value` (lists as JSON).
 """
 from __future__ import annotations
 
@@ -24,12 +26,12 @@ from broncho_jax.configs.datasets import dataset_path
 # `phantoms_recovery` adds overshoot states labelled switch (missed switches), for closed-loop flying;
 # `phantoms_relabel` adds the same states labelled toward other goals (data_pipeline/relabel.py).
 CORPORA = {"phantom": "demos_phantom", "phantoms": "demos_phantoms", "phantoms_recovery": "demos_phantoms_recovery",
-           "phantoms_relabel": "demos_phantoms_relabel"}
+           "phantoms_relabel": "demos_phantoms_relabel", "phantoms_branches": "demos_phantoms_branches"}
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:
   return configs.parse_config_arg(arg, {"data_dir": "data", "scale": "0.5", "fusion": "", "mask": "",
-                                        "corpus": "phantom", "bench_scale": ""})
+                                        "corpus": "phantom", "bench_scale": "", "branches": ""})
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
@@ -69,6 +71,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
           "benchmark_phantom_heldout", bench_scale, data_dir), "weight": 1.0}], "split": "all", "batch_size": 64},
       "val": {"mixture": list(c.input.mixture), "split": "val", "batch_size": 64},
   })
+  if a["branches"]:   # branch choice on the held-out phantom (build benchmark_branches_heldout first)
+    c.evals.branches_heldout = {"mixture": [{"name": "benchmark", "path": dataset_path(
+        "benchmark_branches_heldout", bench_scale, data_dir), "weight": 1.0}], "split": "all", "batch_size": 64,
+        "branch_choice": True}
 
   if variant == "paper":
     c.input.batch_size = 256

@@ -52,6 +52,11 @@ DATASETS: dict[str, DatasetSpec] = {s.name: s for s in (
                 "switching and the turn at a bifurcation must follow the goal image",
                 shard_instances=256, phantom_family=True,
                 gen_overrides=(("miss_switch", 0.3), ("relabel_next_goal", 0.3), ("relabel_other_targets", 4))),
+    DatasetSpec("demos_phantoms_branches", "demonstrations", "phantoms_branches", "phantom",
+                PAPER_INSTANCES["phantom_manual"],
+                "ours: branch-contrast pairs in the training phantoms (data_pipeline/branch_contrast.py): one frame "
+                "near a bifurcation with each child's subgoal view and the label toward it, where the labels differ",
+                shard_instances=256, phantom_family=True, gen_overrides=(("branch_pairs", 1),)),
     DatasetSpec("explore_phantom", "exploration", "phantom", "phantom", PAPER_INSTANCES["phantom_synthetic"],
                 "random exploration triplets in the phantom (source of the CycleGAN synthetic instances)"),
     DatasetSpec("realgoal_phantom", "demonstrations", "realgoal", "phantom", PAPER_INSTANCES["phantom_realgoal"],
@@ -62,6 +67,9 @@ DATASETS: dict[str, DatasetSpec] = {s.name: s for s in (
                 "expert demonstrations in vivo (porcine, respiration, specular, mucus, blood, bubbles)"),
     DatasetSpec("benchmark_phantom_heldout", "benchmark", "phantom_heldout", "phantom", BENCHMARK_INSTANCES,
                 "offline benchmark on the separate phantom (seed 1000): pairs with 1-4 acceptable actions"),
+    DatasetSpec("benchmark_branches_heldout", "benchmark", "branches_heldout", "phantom", BENCHMARK_INSTANCES,
+                "branch choice on the separate phantom (seed 1000): branch-contrast pairs, scored by "
+                "metrics.offline.branch_choice", gen_overrides=(("branch_pairs", 1),)),
     DatasetSpec("benchmark_invivo_heldout", "benchmark", "invivo_heldout", "invivo", BENCHMARK_INSTANCES,
                 "in vivo-domain benchmark on held-out porcine trees 200-201"),
     DatasetSpec("user", "user", "user", "", None, "a directory of recorded episodes (docs/recorded_format.md)"),

@@ -84,13 +84,13 @@ def make_method(spec, critic=None):
   if kind == "expert":
     return policies.oracle_policy(), 1
   if kind in ("reactive", "gnm"):
-    return policies.trained_policy(spec.workdir), restore.history_frames(spec.workdir)
+    return policies.greedy_policy(spec.workdir)   # a run directory, or a bundle: what the robot would fly
   if kind == "ours":
     opts = dict(spec.get("options", {}))
     use_critic = opts.pop("critic", True)
-    ctl = hierarchy.HierarchicalController(policies.trained_logits(spec.workdir),
-                                           critic=critic if use_critic else None, **opts)
-    return ctl, restore.history_frames(spec.workdir)
+    logits, history = policies.policy_logits(spec.workdir)
+    ctl = hierarchy.HierarchicalController(logits, critic=critic if use_critic else None, **opts)
+    return ctl, history
   raise ValueError(f"unknown method kind {kind!r}; use expert, reactive, gnm or ours")
 
 
@@ -116,8 +116,9 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
     targets = _targets(world, tree)
     for seed in config.seeds:
       for spec in config.methods:
-        if spec.kind != "expert" and not restore.is_run_dir(spec.get("workdir", "")):
-          skipped.append(f"{spec.name}: no trained run at {spec.get('workdir')!r}")
+        source = spec.get("workdir", "")
+        if spec.kind != "expert" and not (restore.is_run_dir(source) or policies.is_bundle_dir(source)):
+          skipped.append(f"{spec.name}: no trained run or bundle at {source!r}")
           continue
         policy, history = make_method(spec, critic)
         if world.get("lens_contamination", False) and spec.kind != "expert":

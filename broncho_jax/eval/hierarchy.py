@@ -61,6 +61,8 @@ class HierarchicalController:
   # --- run_trials hooks -----------------------------------------------------------------------------
   def bind(self, env: env_lib.BatchedEnv) -> None:
     self.env = env
+    if hasattr(self.logits_fn, "bind"):   # a bundle's stream states start afresh with the trials
+      self.logits_fn.bind(env)
     b = len(env.plans)
     self.agents, self.providers = [], []
     for i, plan in enumerate(env.plans):

@@ -5,6 +5,8 @@ The runtime has its own exported-bundle path; this one is for evaluation inside 
 """
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,6 +47,72 @@ def trained_policy(workdir: str):
     return np.argmax(logits(obs, goal), -1)
 
   return policy
+
+
+# ------------------------------------------------------------------------------------------ exported bundles
+def is_bundle_dir(path: str) -> bool:
+  from broncho_jax.formats.bundle import MANIFEST_FILE
+  return bool(path) and os.path.isfile(os.path.join(path, MANIFEST_FILE))
+
+
+class BundleLogits:
+  """Batched logits `fn(obs (B, P+1, H, W, 3), goal (B, H, W, 3)) -> (B, 7)` of an exported bundle, run as the
+  robot runs it: the runtime's verified `Policy.step` (batch 1, streaming), one stream state per scope. Each
+  call feeds every scope its newest frame (the harness appends one frame per step, as the robot's camera
+  does), and the goal embedding is recomputed when a scope's goal view changes. `bind(env)` starts every
+  scope's episode afresh."""
+
+  def __init__(self, bundle_dir: str):
+    from broncho_jax.runtime.bundle import load_bundle   # the runtime's loader: what is deployed is evaluated
+    self.bundle = load_bundle(bundle_dir)
+    self.policy = self.bundle.policy
+    self.context_size = int(self.bundle.manifest["context_size"])
+    self.policy.reset()
+    self.initial = self.policy.state   # the episode-start state (device arrays: every scope may share it)
+    self.states, self.goals = [], []
+
+  def bind(self, env) -> None:
+    self.states, self.goals = [self.initial] * len(env.plans), [None] * len(env.plans)
+
+  def __call__(self, obs, goal):
+    obs, goal = np.asarray(obs), np.asarray(goal)
+    if len(self.states) != len(obs):
+      self.states, self.goals = [self.initial] * len(obs), [None] * len(obs)
+    out = np.zeros((len(obs), len(self.policy.actions)), np.float32)
+    for i in range(len(obs)):
+      changed = self.goals[i] is None or not np.array_equal(self.goals[i], goal[i])
+      self.policy.state = self.states[i]
+      out[i], _ = self.policy.step(obs[i, -1], goal[i], changed)
+      self.states[i], self.goals[i] = self.policy.state, goal[i]
+    return out
+
+
+class _GreedyBundle:
+  def __init__(self, logits: BundleLogits):
+    self.logits = logits
+
+  def bind(self, env) -> None:
+    self.logits.bind(env)
+
+  def __call__(self, obs, goal, active):
+    del active
+    return np.argmax(self.logits(obs, goal), -1)
+
+
+def policy_logits(source: str):
+  """(batched logits fn, observation history P) of a run directory or an exported bundle directory."""
+  if is_bundle_dir(source):
+    logits = BundleLogits(source)
+    return logits, logits.context_size
+  return trained_logits(source), restore.history_frames(source)
+
+
+def greedy_policy(source: str):
+  """(greedy `run_trials` policy, history P) of a run directory or an exported bundle directory."""
+  if is_bundle_dir(source):
+    logits = BundleLogits(source)
+    return _GreedyBundle(logits), logits.context_size
+  return trained_policy(source), restore.history_frames(source)
 
 
 def oracle_policy():

@@ -84,3 +84,32 @@ def switch_scores(pred, acceptable) -> dict[str, float]:
   return {"switch_precision": float(_safe_div(tp, predicted.sum())),
           "switch_recall": float(_safe_div(tp, allowed.sum())),
           "switch_predicted": int(predicted.sum()), "switch_acceptable": int(allowed.sum())}
+
+
+def frame_groups(frames: np.ndarray) -> np.ndarray:
+  """Group ids of consecutive records that show the same observation frame (a branch-contrast pair, see
+  data_pipeline/branch_contrast.py): (N,) int, a new id wherever the frame changes."""
+  flat = np.asarray(frames).reshape(len(frames), -1)
+  if len(flat) == 0:
+    return np.zeros(0, np.int64)
+  change = np.concatenate([[True], np.any(flat[1:] != flat[:-1], axis=1)])
+  return np.cumsum(change) - 1
+
+
+def branch_choice(pred, acceptable: np.ndarray, groups) -> dict[str, float]:
+  """Goal use at bifurcations: records that share a frame (`groups`) each pair it with another child's goal.
+  A record counts as right when the predicted action is acceptable toward its own goal and toward none of
+  the other goals of its group (a forward both children accept says nothing about the choice). Groups of
+  one record are skipped. Returns branch_choice (share of records right) and branch_pairs (groups)."""
+  pred, acc, groups = np.asarray(pred), np.asarray(acceptable, bool), np.asarray(groups)
+  right, counted, n_groups = 0, 0, 0
+  for g in np.unique(groups):
+    idx = np.flatnonzero(groups == g)
+    if len(idx) < 2:
+      continue
+    n_groups += 1
+    for i in idx:
+      others = [j for j in idx if j != i]
+      right += int(acc[i, pred[i]] and not acc[others, pred[i]].any())
+      counted += 1
+  return {"branch_choice": right / counted if counted else float("nan"), "branch_pairs": float(n_groups)}

@@ -8,6 +8,7 @@ import jax
 import numpy as np
 import pytest
 
+from broncho_jax.formats import bundle as F
 from broncho_jax.runtime import bundle as B
 
 
@@ -34,8 +35,8 @@ def _rewrite(bundle_dir, edit):
   with open(path) as f:
     m = json.load(f)
   edit(m)
-  m["files"] = {name: B.sha256_file(os.path.join(bundle_dir, name)) for name in m["files"]}
-  m["manifest_sha256"] = B.canonical_manifest_digest(m)
+  m["files"] = {name: F.sha256_file(os.path.join(bundle_dir, name)) for name in m["files"]}
+  m["manifest_sha256"] = F.canonical_manifest_digest(m)
   with open(path, "w") as f:
     json.dump(m, f)
 

@@ -70,7 +70,8 @@ class ReactiveTask:
     return iter(pipeline.make_pipeline(cfg, train=True))
 
   def evaluate(self, config, eval_fn) -> dict:
-    """eval/<name>/{accuracy, precision_*, recall_*, f1_*} for each entry of config.evals."""
+    """eval/<name>/{accuracy, precision_*, recall_*, f1_*, accuracy_shuffled_goal} for each entry of
+    config.evals, and branch_choice for an entry with `branch_choice: True`."""
     from data_pipeline import pipeline
     out = {}
     for name, ev in config.get("evals", {}).items():
@@ -100,6 +101,9 @@ class ReactiveTask:
       res["chance_accuracy"] = offline.chance_accuracy(acc)
       res.update(offline.switch_scores(pred, acc))
       res["accuracy_shuffled_goal"] = _shuffled_goal_accuracy(eval_fn, kept, acc)
+      if ev.get("branch_choice", False):   # a branch-contrast set (data_pipeline/branch_contrast.py)
+        frames = np.concatenate([o[v][:, -1] for o, _, v in kept])
+        res.update(offline.branch_choice(pred, acc, offline.frame_groups(frames)))
       out.update({f"eval/{name}/{k}": v for k, v in res.items()})
     return out
 
