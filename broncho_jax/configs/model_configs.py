@@ -24,7 +24,11 @@ class EfficientNetConfig:
   bn_momentum: float = 0.99
   bn_eps: float = 1e-3
   padding_size: tuple[int, int] | None = None   # None: dynamic SAME; (224, 224): efficientnet_pytorch's static pads
-  depthwise: str = "shift"          # "shift" (fast on CPU) or "grouped" (lax feature_group_count, the reference)
+  # "shift" (a sum of shifted multiply-adds: ~10x faster on XLA:CPU), "grouped" (lax feature_group_count, the
+  # reference, what GPU/TPU kernels are written for) or "auto": shift on CPU, grouped elsewhere, resolved from the
+  # backend when the model is built (`models.efficientnet.resolve_depthwise`); both give the same values.
+  depthwise: str = "auto"
+  dtype: str = "float32"            # compute dtype ("bfloat16": mixed precision, parameters stay float32)
 
 
 # -------------------------------------------------------------------- MobileNetV2 (GNM's encoders)
@@ -34,7 +38,8 @@ class MobileNetConfig:
   width: float = 1.0
   bn_momentum: float = 0.9
   bn_eps: float = 1e-5
-  depthwise: str = "shift"
+  depthwise: str = "auto"
+  dtype: str = "float32"
 
 
 # ----------------------------------------------------------------- The reactive agent (ViNT-style)
@@ -56,7 +61,8 @@ class ReactiveConfig:
   drop_connect_rate: float = 0.2
   normalize: bool = True          # ImageNet mean/std inside the model
   padding_size: tuple[int, int] | None = None   # (224, 224) reproduces ViNT's static pads (imported checkpoints)
-  depthwise: str = "shift"
+  depthwise: str = "auto"         # see EfficientNetConfig
+  dtype: str = "float32"          # compute dtype; "bfloat16" keeps float32 parameters and optimizer state
 
   @classmethod
   def from_dict(cls, d: Mapping[str, Any]) -> "ReactiveConfig":
@@ -73,7 +79,7 @@ class ReactiveConfig:
   def backbone(self, in_channels: int) -> EfficientNetConfig:
     return EfficientNetConfig(width=self.width, depth=self.depth, in_channels=in_channels,
                               drop_connect_rate=self.drop_connect_rate, padding_size=self.padding_size,
-                              depthwise=self.depthwise)
+                              depthwise=self.depthwise, dtype=self.dtype)
 
   @property
   def seq_len(self) -> int:
@@ -105,7 +111,8 @@ class GNMConfig:
   num_actions: int = NUM_ACTIONS
   width: float = 1.0            # MobileNetV2 width multiplier
   normalize: bool = True
-  depthwise: str = "shift"
+  depthwise: str = "auto"
+  dtype: str = "float32"
 
   @classmethod
   def from_dict(cls, d: Mapping[str, Any]) -> "GNMConfig":
@@ -115,7 +122,7 @@ class GNMConfig:
     return cls(**d)
 
   def encoder(self, frames: int) -> MobileNetConfig:
-    return MobileNetConfig(in_channels=3 * frames, width=self.width, depthwise=self.depthwise)
+    return MobileNetConfig(in_channels=3 * frames, width=self.width, depthwise=self.depthwise, dtype=self.dtype)
 
 
 GNM_VARIANTS: dict[str, dict[str, Any]] = {
@@ -141,6 +148,7 @@ class VAEConfig:
   image_height: int = FRAME_HEIGHT
   image_width: int = FRAME_WIDTH
   stats_momentum: float = 0.99                # running latent mean/std (BatchNorm convention)
+  dtype: str = "float32"                      # compute dtype; posteriors and decoded frames come back float32
 
   @property
   def downsample(self) -> int:
@@ -193,6 +201,7 @@ class DiTConfig:
   # DiT draws its class table from N(0, 0.02^2); the timestep MLP's output is O(1), so such actions start as a
   # few percent of the conditioning and, behind zero-initialised adaLN, take long to matter. Short runs use ~1.
   action_embed_std: float = 0.02
+  dtype: str = "float32"     # compute dtype; the predicted noise comes back float32
 
   @property
   def grid(self) -> tuple[int, int]:
@@ -246,6 +255,7 @@ class CycleGANConfig:
   upsample: str = "transpose"
   height: int = FRAME_HEIGHT
   width: int = FRAME_WIDTH
+  dtype: str = "float32"        # compute dtype; generated frames and patch scores come back float32
 
   @classmethod
   def from_dict(cls, d: dict) -> "CycleGANConfig":

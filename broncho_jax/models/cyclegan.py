@@ -14,6 +14,9 @@ to a multiple of 2**n_down and crops back, so the 64x85 model frames (85 is odd)
 Convolutions are our own small modules rather than nnx.Conv: their weights are drawn on the host
 (`layers.init_normal`) so building the model compiles no per-shape XLA initialiser programs, which on this
 2-core machine is most of the construction time (see `layers.py`).
+
+`dtype="bfloat16"`: the four networks compute in bfloat16 (float32 parameters, instance-norm statistics in
+float32); each returns float32, so the losses, the image histories and the translated frames are float32.
 """
 from __future__ import annotations
 
@@ -40,9 +43,9 @@ class Conv(nnx.Module):
 
   def __call__(self, x_BxHxWxC: jax.Array) -> jax.Array:
     p = self.padding
-    y = jax.lax.conv_general_dilated(x_BxHxWxC, self.kernel.value, (self.stride, self.stride), [(p, p), (p, p)],
-                                     dimension_numbers=_DN)
-    return y + self.bias.value
+    y = jax.lax.conv_general_dilated(x_BxHxWxC, layers.like(self.kernel.value, x_BxHxWxC),
+                                     (self.stride, self.stride), [(p, p), (p, p)], dimension_numbers=_DN)
+    return y + layers.like(self.bias.value, y)
 
 
 class UpConv(nnx.Module):
@@ -53,8 +56,9 @@ class UpConv(nnx.Module):
     self.bias = nnx.Param(layers.constant((dout,), 0.0))
 
   def __call__(self, x_BxHxWxC: jax.Array) -> jax.Array:
-    y = jax.lax.conv_transpose(x_BxHxWxC, self.kernel.value, (2, 2), "SAME", dimension_numbers=_DN)
-    return y + self.bias.value
+    y = jax.lax.conv_transpose(x_BxHxWxC, layers.like(self.kernel.value, x_BxHxWxC), (2, 2), "SAME",
+                               dimension_numbers=_DN)
+    return y + layers.like(self.bias.value, y)
 
 
 class ResizeConv(nnx.Module):
@@ -70,9 +74,10 @@ class ResizeConv(nnx.Module):
 
 def instance_norm(x_BxHxWxC: jax.Array, eps: float = 1e-5) -> jax.Array:
   """Per-image, per-channel normalisation over H and W, no affine parameters (torch's InstanceNorm2d default)."""
-  mean = jnp.mean(x_BxHxWxC, axis=(1, 2), keepdims=True)
-  var = jnp.var(x_BxHxWxC, axis=(1, 2), keepdims=True)
-  return (x_BxHxWxC - mean) * jax.lax.rsqrt(var + eps)
+  x = x_BxHxWxC.astype(jnp.float32)   # statistics in float32 (a no-op for float32 activations)
+  mean = jnp.mean(x, axis=(1, 2), keepdims=True)
+  var = jnp.var(x, axis=(1, 2), keepdims=True)
+  return ((x - mean) * jax.lax.rsqrt(var + eps)).astype(x_BxHxWxC.dtype)
 
 
 def reflect_pad(x_BxHxWxC: jax.Array, p: int) -> jax.Array:
@@ -94,7 +99,7 @@ class ResnetGenerator(nnx.Module):
   """c7s1-ngf, d(2ngf), d(4ngf), R(4ngf) x n_blocks, u(2ngf), u(ngf), c7s1-3, tanh (Johnson et al. / Zhu et al.)."""
 
   def __init__(self, cfg: CycleGANConfig, *, rngs: nnx.Rngs):
-    self.n_down = cfg.n_down
+    self.n_down, self.dtype = cfg.n_down, cfg.dtype
     self.stem = Conv(3, cfg.ngf, 7, rngs=rngs)
     self.down = nnx.List([Conv(cfg.ngf * 2**i, cfg.ngf * 2**(i + 1), 3, stride=2, padding=1, rngs=rngs)
                           for i in range(cfg.n_down)])
@@ -110,7 +115,8 @@ class ResnetGenerator(nnx.Module):
     _, h, w, _ = x_BxHxWx3.shape
     m = 2**self.n_down
     ph, pw = -h % m, -w % m
-    x = jnp.pad(x_BxHxWx3, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="reflect") if ph or pw else x_BxHxWx3
+    x = x_BxHxWx3.astype(layers.compute_dtype(self.dtype))
+    x = jnp.pad(x, ((0, 0), (0, ph), (0, pw), (0, 0)), mode="reflect") if ph or pw else x
     x = jax.nn.relu(instance_norm(self.stem(reflect_pad(x, 3))))
     for conv in self.down:
       x = jax.nn.relu(instance_norm(conv(x)))
@@ -119,7 +125,7 @@ class ResnetGenerator(nnx.Module):
     for conv in self.up:
       x = jax.nn.relu(instance_norm(conv(x)))
     x = jnp.tanh(self.head(reflect_pad(x, 3)))
-    return x[:, :h, :w]
+    return x[:, :h, :w].astype(jnp.float32)
 
 
 class PatchDiscriminator(nnx.Module):
@@ -132,14 +138,15 @@ class PatchDiscriminator(nnx.Module):
     convs += [Conv(chans[-2], chans[-1], 4, stride=1, padding=1, rngs=rngs)]
     self.convs = nnx.List(convs)
     self.head = Conv(chans[-1], 1, 4, stride=1, padding=1, rngs=rngs)
+    self.dtype = cfg.dtype
 
   def __call__(self, x_BxHxWx3: jax.Array) -> jax.Array:
     """Per-patch realness scores (B, H', W', 1) (LSGAN targets: 1 real, 0 fake)."""
-    x = self.convs[0](x_BxHxWx3)
+    x = self.convs[0](x_BxHxWx3.astype(layers.compute_dtype(self.dtype)))
     x = jax.nn.leaky_relu(x, 0.2)
     for conv in self.convs[1:]:
       x = jax.nn.leaky_relu(instance_norm(conv(x)), 0.2)
-    return self.head(x)
+    return self.head(x).astype(jnp.float32)
 
 
 # ------------------------------------------------------------------------------------------ history pool

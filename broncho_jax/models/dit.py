@@ -17,6 +17,9 @@ every frame (the loss and the samplers use the future frames only).
 - Positional embeddings are constants (2-D sincos over the patch grid, 1-D sincos over frames), not parameters.
 - LayerNorm without affine, eps 1e-6; Xavier-uniform Linears; attention via `jax.nn.dot_product_attention`.
 
+`dtype="bfloat16"`: the blocks compute in bfloat16 (float32 parameters; LayerNorm statistics and attention's
+softmax in float32), the timestep embedding is built in float32 and cast, the predicted noise returns float32.
+
 `make_model_fn(graphdef, state)` returns the pure function the samplers in `broncho_jax.diffusion` call.
 """
 from __future__ import annotations
@@ -74,13 +77,14 @@ class Linear(nnx.Module):
     self.bias = nnx.Param(layers.constant((dout,), 0.0))
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    return x @ self.kernel[...] + self.bias[...]
+    return x @ layers.like(self.kernel[...], x) + layers.like(self.bias[...], x)
 
 
 def layer_norm(x: jax.Array, eps: float = 1e-6) -> jax.Array:
-  mean = jnp.mean(x, axis=-1, keepdims=True)
-  var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
-  return (x - mean) * jax.lax.rsqrt(var + eps)
+  xf = x.astype(jnp.float32)   # statistics in float32 (a no-op for float32 activations)
+  mean = jnp.mean(xf, axis=-1, keepdims=True)
+  var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
+  return ((xf - mean) * jax.lax.rsqrt(var + eps)).astype(x.dtype)
 
 
 def modulate(x: jax.Array, shift: jax.Array, scale: jax.Array) -> jax.Array:
@@ -155,8 +159,9 @@ class DiT(nnx.Module):
     return x.reshape(b, f, gh * p, gw * p, c)
 
   def conditioning(self, t_BxF: jax.Array, frame_actions_BxF: jax.Array) -> jax.Array:
-    temb = self.t_mlp2(jax.nn.silu(self.t_mlp1(timestep_embedding(t_BxF))))
-    return temb + self.action_embed(frame_actions_BxF)
+    dtype = layers.compute_dtype(self.config.dtype)
+    temb = self.t_mlp2(jax.nn.silu(self.t_mlp1(timestep_embedding(t_BxF).astype(dtype))))
+    return temb + self.action_embed(frame_actions_BxF).astype(dtype)
 
   def __call__(self, z_BxFxHxWxC: jax.Array, t_BxF: jax.Array, frame_actions_BxF: jax.Array) -> jax.Array:
     cfg = self.config
@@ -167,14 +172,15 @@ class DiT(nnx.Module):
       raise ValueError(f"window of {f} frames exceeds max_frames={cfg.max_frames}")
     if t_BxF.shape != (b, f) or frame_actions_BxF.shape != (b, f):
       raise ValueError(f"timesteps {t_BxF.shape} and frame actions {frame_actions_BxF.shape} must be {(b, f)}")
-    x = self.patch_embed(self.patchify(z_BxFxHxWxC))
+    x = self.patch_embed(self.patchify(z_BxFxHxWxC.astype(layers.compute_dtype(cfg.dtype))))
     # Constants built with numpy at trace time (not attributes: NNX would carry arrays as model state).
-    x = x + sincos_2d(cfg.dim, *cfg.grid)[None, None] + sincos_1d(cfg.dim, np.arange(f))[None, :, None]
+    x = (x + jnp.asarray(sincos_2d(cfg.dim, *cfg.grid)[None, None], x.dtype)
+         + jnp.asarray(sincos_1d(cfg.dim, np.arange(f))[None, :, None], x.dtype))
     c = self.conditioning(t_BxF, frame_actions_BxF)
     for block in self.blocks:
       x = block(x, c)
     shift, scale = jnp.split(self.final_ada(jax.nn.silu(c))[:, :, None], 2, axis=-1)
-    return self.unpatchify(self.final(modulate(layer_norm(x), shift, scale)))
+    return self.unpatchify(self.final(modulate(layer_norm(x), shift, scale))).astype(jnp.float32)
 
 
 def frame_actions(actions_BxK: jax.Array, n_frames: int) -> jax.Array:

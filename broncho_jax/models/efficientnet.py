@@ -15,6 +15,11 @@ Three choices are made for the CPU (ANCHORS.md measured them; the numbers below 
   fusions made the training pass ~3x slower, so the defaults stay);
 - for inference `fold_batchnorm` rewrites every conv+BN pair into a conv with a bias (no per-step normalisation).
 
+On an accelerator the first choice is reversed: GPU and TPU kernels exist for grouped convolutions, and k*k
+shifted copies of every activation are memory traffic they do not need, so `depthwise="auto"` (the default)
+resolves to "shift" on CPU and "grouped" elsewhere when the model is built (`resolve_depthwise`). The trainer
+records the resolved formulation in the run's config.json; both give equal values and gradients.
+
 Padding. `padding_size=None` pads "SAME" for the actual input (at 64x85 the final map is 2x3). The public
 efficientnet_pytorch library used by ViNT pads statically for its nominal 224x224 image instead (every stride-2
 conv gets the pads a 224-wide input needs), which gives 2x2 at 64x85; `padding_size=(224, 224)` reproduces that
@@ -31,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from broncho_jax.models.layers import BatchNorm, Dense, init_normal, matmul
+from broncho_jax.models.layers import BatchNorm, Dense, compute_dtype, init_normal, like, matmul
 from broncho_jax.configs.model_configs import EfficientNetConfig  # noqa: F401  (re-exported: configs live apart from flax)
 
 # The B0 stage table: (repeats, kernel, stride, expand ratio, in channels, out channels); SE ratio 0.25 everywhere.
@@ -162,6 +167,24 @@ def depthwise_conv_grouped(x: jax.Array, kernel: jax.Array, stride: int,
       dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=c)
 
 
+DEPTHWISE = ("shift", "grouped", "auto")
+
+
+def _backend() -> str:
+  """The default backend's platform ("cpu", "gpu", "tpu"); a function so tests can pretend to be elsewhere."""
+  return jax.default_backend()
+
+
+def resolve_depthwise(depthwise: str) -> str:
+  """The depthwise formulation to build: "auto" is "shift" on CPU (XLA:CPU's grouped conv is ~10x slower) and
+  "grouped" on GPU/TPU (native depthwise kernels, no k*k shifted copies of the activation)."""
+  if depthwise not in DEPTHWISE:
+    raise ValueError(f"depthwise must be one of {DEPTHWISE}, got {depthwise!r}")
+  if depthwise == "auto":
+    return "shift" if _backend() == "cpu" else "grouped"
+  return depthwise
+
+
 def swish(x: jax.Array) -> jax.Array:
   return x * jax.nn.sigmoid(x)
 
@@ -177,7 +200,8 @@ class ConvBN(nnx.Module):
   def __init__(self, cin: int, cout: int, kind: str, kernel: int = 1, stride: int = 1, *,
                bn_momentum: float, bn_eps: float, nominal_hw: tuple[int, int] | None = None,
                pad_rule: str = "same", depthwise: str = "shift", rngs: nnx.Rngs):
-    self.kind, self.k, self.stride, self.pad_rule, self.depthwise = kind, kernel, stride, pad_rule, depthwise
+    self.kind, self.k, self.stride, self.pad_rule = kind, kernel, stride, pad_rule
+    self.depthwise = resolve_depthwise(depthwise)   # fixed at build time: the graph never asks the backend again
     self.nominal_hw = None if nominal_hw is None else tuple(int(v) for v in nominal_hw)
     # He-normal with fan-out, as the TF EfficientNet initialises its convs (the torch library leaves torch's default).
     if kind == "full":
@@ -204,6 +228,8 @@ class ConvBN(nnx.Module):
 
   def __call__(self, x: jax.Array) -> jax.Array:
     w = self.kernel[...]
+    if self.kind != "pointwise":   # matmul casts its own kernel (and leaves int8/bf16 inference kernels alone)
+      w = like(w, x)
     if self.kind == "pointwise":
       y = matmul(x, w, self.kernel_transposed, None if self.kernel_scale is None else self.kernel_scale[...])
     elif self.kind == "depthwise":
@@ -214,7 +240,7 @@ class ConvBN(nnx.Module):
                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
     if self.bn is not None:
       return self.bn(y)
-    return y + self.bias[...]
+    return y + like(self.bias[...], y)
 
   def fold_batchnorm(self) -> None:
     """Folds the BN running statistics into the kernel (scales the output-channel axis) and a bias."""
@@ -287,7 +313,7 @@ class EfficientNet(nnx.Module):
     self.head = ConvBN(cin, self.out_channels, "pointwise", rngs=rngs, **bn)
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    x = swish(self.stem(x))
+    x = swish(self.stem(x.astype(compute_dtype(self.cfg.dtype))))
     for block in self.blocks:
       x = block(x)
     return swish(self.head(x))

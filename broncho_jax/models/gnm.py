@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from broncho_jax.models.layers import Dense
+from broncho_jax.models.layers import Dense, compute_dtype
 from broncho_jax.models.mobilenet import MobileNetV2
 from broncho_jax.models.reactive import ReactiveAgent, prepare_images, reactive_config
 from broncho_jax.configs.model_configs import GNM_VARIANTS, GNMConfig, gnm_config  # noqa: F401  (re-exported: configs live apart from flax)
@@ -46,15 +46,16 @@ class GNM(nnx.Module):
     if t != self.cfg.context_size + 1:
       raise ValueError(f"expected {self.cfg.context_size + 1} observation frames, got {t}")
     # (B, T, H, W, 3) -> (B, H, W, 3T): frame-major channels, like torch.cat(frames, dim=1) in NCHW.
-    stack = jnp.moveaxis(prepare_images(obs, self.cfg.normalize), 1, 3).reshape(b, h, w, t * c)
+    dtype = compute_dtype(self.cfg.dtype)   # layers follow the activations' dtype (layers.like)
+    stack = jnp.moveaxis(prepare_images(obs, self.cfg.normalize).astype(dtype), 1, 3).reshape(b, h, w, t * c)
     obs_enc = jax.nn.relu(self.obs_proj(self.obs_encoder.features(stack)))
-    both = jnp.concatenate([stack, prepare_images(goal, self.cfg.normalize)], axis=-1)
+    both = jnp.concatenate([stack, prepare_images(goal, self.cfg.normalize).astype(dtype)], axis=-1)
     goal_enc = jax.nn.relu(self.goal_proj1(self.goal_encoder.features(both)))
     goal_enc = jax.nn.relu(self.goal_proj2(goal_enc))
     z = jnp.concatenate([obs_enc, goal_enc], axis=-1)
     for linear in self.mlp:
       z = jax.nn.relu(linear(z))
-    return self.logits(z)
+    return self.logits(z).astype(jnp.float32)
 
 
 POLICIES = ("reactive", "vint", "gnm")

@@ -9,6 +9,12 @@ tracing (`nnx.eval_shape`, jit) the same draws fall back to jax.random, so shape
 `Dense` and `pointwise` also carry the inference switches of the streaming step (policy_step.stream_params): kernels
 stored (out, in), a bfloat16 kernel (bf16 inputs, float32 accumulation), and for Dense an int8 kernel with dynamic
 int8 activations; a batch-1 control cycle is bound by the weight bytes it streams from memory.
+
+Mixed precision (`dtype="bfloat16"` in a model config): a model casts its input to the compute dtype once, and
+every layer here follows the dtype of the activations it meets: float32 parameters are cast to bfloat16 where
+they are used (`like`), so parameters, their gradients and the optimizer state stay float32 while the dots and
+convolutions run in bfloat16. Normalisation statistics are computed in float32 (E[x^2] - E[x]^2 in bfloat16
+cancels to noise) and applied in the activations' dtype. With float32 activations nothing changes.
 """
 from __future__ import annotations
 
@@ -45,6 +51,25 @@ def constant(shape: tuple[int, ...], value: float) -> jax.Array:
   return jax.device_put(np.full(shape, value, np.float32))
 
 
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+
+
+def compute_dtype(name: str) -> jnp.dtype:
+  """The compute dtype a model config names. float16 is left out: without loss scaling its gradients underflow."""
+  if name not in COMPUTE_DTYPES:
+    raise ValueError(f"unknown compute dtype {name!r}; use one of {sorted(COMPUTE_DTYPES)}")
+  return COMPUTE_DTYPES[name]
+
+
+def like(p: jax.Array, x: jax.Array) -> jax.Array:
+  """`p` (a parameter or constant) in the dtype of activation `x` when `x` is lower-precision float: a float32
+  parameter meeting bfloat16 activations is used in bfloat16 (its gradient flows back to float32 through the
+  cast); otherwise `p` unchanged, so int8/bf16 inference kernels and float32 models keep their paths."""
+  if x.dtype == jnp.bfloat16 and p.dtype == jnp.float32:
+    return p.astype(x.dtype)
+  return p
+
+
 def matmul(x: jax.Array, w: jax.Array, transposed: bool = False, scale: jax.Array | None = None) -> jax.Array:
   """x @ w over the last axis, w stored (in, out), or (out, in) when `transposed`.
 
@@ -71,6 +96,7 @@ def matmul(x: jax.Array, w: jax.Array, transposed: bool = False, scale: jax.Arra
     else:
       acc = jax.lax.dot_general(xq, w, dims, preferred_element_type=jnp.int32)
     return acc.astype(jnp.float32) * x_scale * scale
+  w = like(w, x)
   if w.dtype == x.dtype:
     return jax.lax.dot_general(x, w, dims)
   return jax.lax.dot_general(x.astype(w.dtype), w, dims, preferred_element_type=jnp.float32)
@@ -98,7 +124,8 @@ class Dense(nnx.Module):
 
   def __call__(self, x: jax.Array) -> jax.Array:
     scale = None if self.kernel_scale is None else self.kernel_scale[...]
-    return matmul(x, self.kernel[...], self.kernel_transposed, scale) + self.bias[...]
+    y = matmul(x, self.kernel[...], self.kernel_transposed, scale)
+    return y + like(self.bias[...], y)
 
 
 class LayerNorm(nnx.Module):
@@ -109,9 +136,11 @@ class LayerNorm(nnx.Module):
     self.bias = nnx.Param(constant((dim,), 0.0))
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    mean = jnp.mean(x, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
-    return (x - mean) * jax.lax.rsqrt(var + self.epsilon) * self.scale[...] + self.bias[...]
+    xf = x.astype(jnp.float32)   # statistics in float32 (a no-op for float32 activations)
+    mean = jnp.mean(xf, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
+    y = (xf - mean) * jax.lax.rsqrt(var + self.epsilon) * self.scale[...] + self.bias[...]
+    return y.astype(x.dtype)
 
 
 class BatchNorm(nnx.Module):
@@ -135,10 +164,12 @@ class BatchNorm(nnx.Module):
     else:
       axes = tuple(range(x.ndim - 1))
       # One pass for both moments (E[x], E[x^2]) so XLA reads the activation once; clamp the round-off.
-      mean = jnp.mean(x, axis=axes)
-      var = jnp.maximum(jnp.mean(jnp.square(x), axis=axes) - jnp.square(mean), 0.0)
+      # In float32 whatever the activations' dtype (the cast is a no-op for float32 ones).
+      xf = x.astype(jnp.float32)
+      mean = jnp.mean(xf, axis=axes)
+      var = jnp.maximum(jnp.mean(jnp.square(xf), axis=axes) - jnp.square(mean), 0.0)
       m = self.momentum
       self.mean[...] = m * self.mean[...] + (1 - m) * jax.lax.stop_gradient(mean)
       self.var[...] = m * self.var[...] + (1 - m) * jax.lax.stop_gradient(var)
     inv = jax.lax.rsqrt(var + self.epsilon) * self.scale[...]
-    return x * inv + (self.bias[...] - mean * inv)
+    return x * like(inv, x) + like(self.bias[...] - mean * inv, x)

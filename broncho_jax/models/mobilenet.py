@@ -14,6 +14,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from broncho_jax.models.efficientnet import ConvBN
+from broncho_jax.models.layers import compute_dtype
 from broncho_jax.configs.model_configs import MobileNetConfig  # noqa: F401  (re-exported: configs live apart from flax)
 
 # (expand ratio t, channels c, repeats n, first stride s), torchvision's inverted_residual_setting.
@@ -75,7 +76,7 @@ class MobileNetV2(nnx.Module):
     self.head = ConvBN(cin, self.out_channels, "pointwise", **conv)
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    x = relu6(self.stem(x))
+    x = relu6(self.stem(x.astype(compute_dtype(self.cfg.dtype))))
     for block in self.blocks:
       x = block(x)
     return relu6(self.head(x))

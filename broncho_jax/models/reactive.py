@@ -23,7 +23,7 @@ import numpy as np
 from flax import nnx
 
 from broncho_jax.models.efficientnet import EfficientNet
-from broncho_jax.models.layers import Dense, LayerNorm
+from broncho_jax.models.layers import Dense, LayerNorm, compute_dtype, like
 from broncho_jax.configs.model_configs import VARIANTS, ReactiveConfig, reactive_config  # noqa: F401  (re-exported: configs live apart from flax)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -76,7 +76,8 @@ class EncoderLayer(nnx.Module):
     logits = jnp.einsum("bqhc,bkhc->bhqk", q, k) / math.sqrt(d // self.heads)
     if mask is not None:
       logits = jnp.where(mask, logits, jnp.finfo(logits.dtype).min)
-    weights = self.attn_drop(jax.nn.softmax(logits, axis=-1))
+    # Softmax in float32 (its sum of exponentials is where bfloat16 loses most), weights back in x's dtype.
+    weights = self.attn_drop(jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(x.dtype))
     attn = jnp.einsum("bhqk,bkhc->bqhc", weights, v).reshape(b, s, d)
     x = x + self.drop1(self.out(attn))
     h = self.drop_ff(jax.nn.gelu(self.ff1(self.norm2(x)), approximate=False))
@@ -100,14 +101,14 @@ class ActionHead(nnx.Module):
 
   def __call__(self, tokens: jax.Array) -> jax.Array:
     b, s, _ = tokens.shape
-    x = tokens + self.positions[...][:s]
+    x = tokens + like(self.positions[...][:s], tokens)
     mask = jnp.tril(jnp.ones((s, s), bool)) if self.causal else None
     for layer in self.layers:
       x = layer(x, mask)
     x = x.reshape(b, -1)
     for linear in self.mlp:
       x = jax.nn.relu(linear(x))
-    return self.logits(x)
+    return self.logits(x).astype(jnp.float32)   # the loss (and the runtime) see float32 logits
 
 
 class ReactiveAgent(nnx.Module):
@@ -127,7 +128,8 @@ class ReactiveAgent(nnx.Module):
     self.head = ActionHead(cfg, rngs=rngs)
 
   def _prepare(self, images: jax.Array) -> jax.Array:
-    return prepare_images(images, self.cfg.normalize)
+    # Normalised in float32, then cast once to the compute dtype: every layer follows it (layers.like).
+    return prepare_images(images, self.cfg.normalize).astype(compute_dtype(self.cfg.dtype))
 
   def encode_obs(self, frames: jax.Array) -> jax.Array:
     """(N, H, W, 3) frames -> (N, d) observation embeddings (each frame encoded on its own)."""

@@ -15,6 +15,8 @@ checkpointed with the weights), and `encode` returns standardised latents, `deco
 is self-contained: no separate statistics file to keep in sync.
 
 Layers are initialised on the host with numpy (see `layers.py`: per-shape XLA init programs are slow here).
+`dtype="bfloat16"` runs the convolutions in bfloat16 (float32 parameters, GroupNorm statistics in float32); the
+posterior and the decoded frames come back float32, so losses and latent statistics are float32 as before.
 """
 from __future__ import annotations
 
@@ -41,9 +43,9 @@ class Conv(nnx.Module):
   def __call__(self, x: jax.Array) -> jax.Array:
     k = self.kernel.shape[0]
     pad = (k - 1) // 2
-    y = jax.lax.conv_general_dilated(x, self.kernel[...], (self.stride, self.stride), [(pad, pad), (pad, pad)],
-                                     dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    return y + self.bias[...]
+    y = jax.lax.conv_general_dilated(x, layers.like(self.kernel[...], x), (self.stride, self.stride),
+                                     [(pad, pad), (pad, pad)], dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y + layers.like(self.bias[...], y)
 
 
 class GroupNorm(nnx.Module):
@@ -55,11 +57,11 @@ class GroupNorm(nnx.Module):
 
   def __call__(self, x: jax.Array) -> jax.Array:
     b, h, w, c = x.shape
-    g = x.reshape(b, h, w, self.groups, c // self.groups)
+    g = x.reshape(b, h, w, self.groups, c // self.groups).astype(jnp.float32)   # statistics in float32
     mean = jnp.mean(g, axis=(1, 2, 4), keepdims=True)
     var = jnp.mean(jnp.square(g - mean), axis=(1, 2, 4), keepdims=True)
     g = (g - mean) * jax.lax.rsqrt(var + self.epsilon)
-    return g.reshape(b, h, w, c) * self.scale[...] + self.bias[...]
+    return (g.reshape(b, h, w, c) * self.scale[...] + self.bias[...]).astype(x.dtype)
 
 
 class ResBlock(nnx.Module):
@@ -120,25 +122,25 @@ class VAE(nnx.Module):
     cfg = self.config
     if images.shape[-3:] != (cfg.image_height, cfg.image_width, 3):
       raise ValueError(f"VAE expects (..., {cfg.image_height}, {cfg.image_width}, 3) frames, got {images.shape}")
-    x = jnp.asarray(images, jnp.float32) * 2.0 - 1.0
+    x = (jnp.asarray(images, jnp.float32) * 2.0 - 1.0).astype(layers.compute_dtype(cfg.dtype))
     x = jnp.pad(x, ((0, 0), (0, 0), (0, cfg.padded_width - cfg.image_width), (0, 0)), mode="edge")
     h = self.conv_in(x)
     for level in self.enc:
       for layer in level:
         h = layer(h)
     h = self.enc_out(jax.nn.silu(self.enc_norm(self.enc_mid(h))))
-    mean, logvar = jnp.split(h, 2, axis=-1)
+    mean, logvar = jnp.split(h.astype(jnp.float32), 2, axis=-1)
     return mean, jnp.clip(logvar, -30.0, 20.0)
 
   def decode_raw(self, z: jax.Array) -> jax.Array:
     """Unstandardised latents -> frames in roughly [0, 1] (unclipped, for the loss), cropped to 85 columns."""
-    h = self.dec_mid(self.dec_in(z))
+    h = self.dec_mid(self.dec_in(z.astype(layers.compute_dtype(self.config.dtype))))
     for i, level in enumerate(self.dec):
       for layer in level:
         if isinstance(layer, Conv):
           h = _upsample2(h)
         h = layer(h)
-    x = self.dec_out(jax.nn.silu(self.dec_norm(h)))
+    x = self.dec_out(jax.nn.silu(self.dec_norm(h))).astype(jnp.float32)
     return x[:, :, :self.config.image_width] * 0.5 + 0.5
 
   def update_latent_stats(self, mean: jax.Array) -> None:
