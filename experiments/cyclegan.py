@@ -69,8 +69,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       "name": "adam", "lr": 2e-4, "b1": 0.5, "b2": 0.999, "eps": 1e-8, "weight_decay": 0.0,
       "schedule": "linear_decay", "decay_start_frac": 0.5, "warmup_steps": 0, "clip_norm": 0.0,
       "ema_decay": 0.0, "steps_per_decay_unit": 1})
+  # profile_steps [a, b]: a jax.profiler trace of steps a..b-1 under the work directory (train/accelerator.py).
   c.train = ml_collections.ConfigDict({"steps": 2000, "log_every": 50, "eval_every": 500, "ckpt_every": 500,
-                                       "keep": 2, "tensorboard": True, "async": True})
+                                       "keep": 2, "tensorboard": True, "async": True,
+                                       "profile_steps": []})
   c.replicas = ml_collections.ConfigDict({"seeds": [], "lrs": []})
   # Translated vs true virtual view (SSIM) on held-out exploration trajectories, during training.
   c.evals = ml_collections.ConfigDict({"style": {"path": explore, "n": 64, "split": "val", "batch_size": 16}})

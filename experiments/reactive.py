@@ -60,8 +60,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       "steps_per_decay_unit": 1})
   # The paper's plain cross-entropy; per-action weights (7 floats, Action order) to up-weight rare labels.
   c.loss = ml_collections.ConfigDict({"class_weights": []})
+  # profile_steps [a, b]: a jax.profiler trace of steps a..b-1 under the work directory (train/accelerator.py).
   c.train = ml_collections.ConfigDict({"steps": 2000, "log_every": 50, "eval_every": 500, "ckpt_every": 500,
-                                       "keep": 3, "tensorboard": True, "async": True})
+                                       "keep": 3, "tensorboard": True, "async": True,
+                                       "profile_steps": []})
   c.replicas = ml_collections.ConfigDict({"seeds": [], "lrs": []})
   # Offline benchmark on the held-out phantom (seed 1000), all of it; plus the training data's val split.
   c.evals = ml_collections.ConfigDict({

@@ -47,8 +47,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       "name": "adamw", "lr": 1e-3, "weight_decay": 1e-4, "b1": 0.9, "b2": 0.999, "eps": 1e-8,
       "schedule": "cosine", "warmup_steps": 50, "final_lr_frac": 0.05, "clip_norm": 1.0, "ema_decay": 0.0,
       "steps_per_decay_unit": 1})
+  # profile_steps [a, b]: a jax.profiler trace of steps a..b-1 under the work directory (train/accelerator.py).
   c.train = ml_collections.ConfigDict({"steps": 300, "log_every": 25, "eval_every": 150, "ckpt_every": 150,
-                                       "keep": 2, "tensorboard": True, "async": True})
+                                       "keep": 2, "tensorboard": True, "async": True,
+                                       "profile_steps": []})
   c.replicas = ml_collections.ConfigDict({"seeds": [], "lrs": []})
   # Reconstruction PSNR / SSIM on the validation trajectories of the training data.
   c.evals = ml_collections.ConfigDict({

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from broncho_jax.train import checkpoint as ckpt_lib
+from broncho_jax.train import accelerator, checkpoint as ckpt_lib
 from broncho_jax.train import distributed, metrics as metrics_lib, optim, state as state_lib
 
 
@@ -93,6 +93,8 @@ def train(config, workdir: str, task, progress: bool = True, stop_after: int | N
   would (time-boxed cluster slots re-queue the same command; it resumes from the last checkpoint).
   """
   distributed.maybe_initialize()
+  accelerator.resolve_model_config(config)   # config.json records the depthwise formulation that was built
+  profiler = accelerator.StepProfiler(workdir, accelerator.profile_window(config))
   write_config(config, workdir)
   graphdef, state, train_step, eval_step, mesh, n_rep = build(config, task)
   local_batch = distributed.check_batch_size(int(config.input.batch_size), mesh)
@@ -111,6 +113,7 @@ def train(config, workdir: str, task, progress: bool = True, stop_after: int | N
   log_every, eval_every = int(tc.get("log_every", 50)), int(tc.get("eval_every", 0))
   end = total if stop_after is None else min(total, start + int(stop_after))
   for step in range(start, end):
+    profiler.at(step, state)
     batch = distributed.put_batch(next(train_iter), mesh)
     state, m = train_step(state, batch)
     acc.append(m)
@@ -129,6 +132,7 @@ def train(config, workdir: str, task, progress: bool = True, stop_after: int | N
       # The next step donates `state`, and orbax leaves it to the caller not to touch buffers an async
       # write may still read: the write gets its own copy (one copy per save, not per step).
       ckpt.save(done, jax.tree.map(jnp.copy, state), train_iter, force=(done == total))
+  profiler.stop(state)
   bar.close()
   ckpt.close()
   writer.close()
