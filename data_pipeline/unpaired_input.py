@@ -16,7 +16,9 @@ a CycleGAN trained on the train side can be judged on held-out trajectories.
 The pipeline: real frames (shuffled, repeated) -> each paired with a virtual frame drawn by a seeded
 generator keyed on the example's position (the reference's "unaligned" dataset: index i for A, a random
 index for B) -> optional horizontal flip of each frame -> batch. All of it is a grain MapDataset, so the
-iterator state is a position and resumes exactly.
+iterator state is a position and resumes exactly. In a multi-process job each process takes a strided shard
+of both piles (its real frames, and the virtual frames it draws from): the processes read disjoint frames and
+together cover every one.
 """
 from __future__ import annotations
 
@@ -183,8 +185,10 @@ def make_pipeline(config, real: np.ndarray | None = None, virtual: np.ndarray | 
   if virtual is None:
     virtual = load_frames(config.virtual, config.split, config.val_fraction, config.split_salt)
   ds = grain.MapDataset.source(ArraySource(real))[shard_index::shard_count]
-  if len(ds) == 0:
-    raise ValueError(f"no real frames on shard {shard_index}/{shard_count}")
+  virtual = virtual[shard_index::shard_count]   # this process draws its virtual frames from its own shard too
+  if len(ds) == 0 or len(virtual) == 0:
+    raise ValueError(f"no real or no virtual frames on shard {shard_index}/{shard_count} "
+                     f"({len(ds)} real, {len(virtual)} virtual)")
   ds = ds.shuffle(seed=int(config.seed)).repeat()
   ds = ds.map_with_index(PairWithVirtual(virtual, int(config.seed) * 7919 + shard_index, bool(config.flip)))
   ds = ds.batch(int(config.batch_size), drop_remainder=True)
