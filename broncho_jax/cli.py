@@ -73,6 +73,9 @@ def _cmd_bench(args) -> int:
   elif args.what == "critic":
     from broncho_jax.bench import critic as bench_critic
     result = bench_critic.benchmark_critic(args.vae, args.dit, ddim_steps=args.ddim_steps)
+  elif args.what == "accelerator":
+    from broncho_jax.bench import accelerator as bench_accelerator
+    result = bench_accelerator.benchmark_accelerator(quick=args.quick)
   else:
     raise SystemExit(f"unknown benchmark {args.what!r}")
   _emit(json.dumps(result))
@@ -311,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     job.set_defaults(fn=_cmd_job)
 
   bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
-  bench.add_argument("what", choices=("render", "policy", "runtime", "data", "critic"))
+  bench.add_argument("what", choices=("render", "policy", "runtime", "data", "critic", "accelerator"))
   bench.add_argument("--bundle", default="", help="runtime: comma-separated bundles (default: the paper-size "
                      "agent exported float32 and int8)")
   bench.add_argument("--steps", type=int, default=100, help="runtime: timed control steps per bundle")
@@ -321,6 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
   bench.add_argument("--batch", type=int, default=64)
   bench.add_argument("--torch", choices=("auto", "on", "off"), default="auto",
                      help="policy: time the PyTorch eager baseline beside ours (auto: when torch is importable)")
+  bench.add_argument("--quick", action="store_true",
+                     help="accelerator: tiny/small sizes and few steps, a CPU smoke test of a few minutes")
+  bench.add_argument("--json", action="store_true", help="accepted for scripts: every benchmark prints JSON")
   bench.set_defaults(fn=_cmd_bench)
   return p
 

@@ -90,14 +90,14 @@ class _TrainCase:
   """The shared trainer's jitted step (forward in training mode, cross-entropy, backward, AdamW as ViNT:
   lr 5e-4, weight decay 0.01) on a fixed random batch; each call is one step on the donated state."""
 
-  def __init__(self, variant: str, batch: int, seed: int, fusion: str):
+  def __init__(self, variant: str, batch: int, seed: int, fusion: str, **overrides: Any):
     from ml_collections import ConfigDict
 
     from broncho_jax.models.reactive import reactive_config
     from broncho_jax.train import state as state_lib
     from broncho_jax.train.tasks.reactive import ReactiveTask
     task = ReactiveTask()
-    cfg = ConfigDict({"model": reactive_config(variant, fusion=fusion).to_dict()})
+    cfg = ConfigDict({"model": reactive_config(variant, fusion=fusion, **overrides).to_dict()})   # e.g. dtype
     tx = optax.adamw(5e-4, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.01)
     graphdef, self.state = state_lib.init_state(task, cfg, tx, seed)
     self.step_fn = jax.jit(state_lib.make_train_step(task, graphdef, tx), donate_argnums=0)   # as `broncho train`
