@@ -4,9 +4,10 @@
   broncho sweep --config experiments/reactive.py:paper --backend slurm     # writes + prints sbatch
   broncho sweep --collect --base runs/sweep                                # results.json / results.md
 
-Each run is `broncho train --config <spec> --workdir <dir> --config.k=v ...` with its own work directory
-base/<experiment>/<hash>, the hash of its sorted overrides: re-expanding the same sweep finds the same
-directories, so a re-launched sweep resumes every run from its checkpoint instead of starting over. Overrides
+Each run is `broncho train --config <spec> --workdir <dir> --config.k=v ...` (`broncho eval ...` for a
+closed-loop experiment, on every backend) with its own work directory base/<experiment>/<hash>, the hash of
+its sorted overrides: re-expanding the same sweep finds the same directories, so a re-launched sweep resumes
+every run from its checkpoint instead of starting over. Overrides
 are applied to the config at expansion time, so a typo fails before a hundred jobs are queued.
 Backends: local (sequential, or N processes at once), SLURM (an array job from launch/slurm/train.sbatch),
 Kubernetes (one JobSet per run from launch/k8s/jobset.yaml). Expanding and launching needs the standard
@@ -177,13 +178,15 @@ def run_local(runs: Sequence[Run], processes: int = 1, command: Sequence[str] | 
 
 
 def write_slurm(runs: Sequence[Run], template: str = SBATCH_TEMPLATE, root: str | None = None) -> tuple[str, str]:
-  """An array job: sweep_args.txt (one run's train arguments per line, shell-quoted) and sweep.sbatch (the
-  template with --array and the args file filled in). Returns (script path, the sbatch command to run)."""
+  """An array job: sweep_args.txt (one run's subcommand and arguments per line, shell-quoted) and sweep.sbatch
+  (the template with --array and the args file filled in). Returns (script path, the sbatch command to run)."""
   exp = experiment_dir(runs)
   os.makedirs(os.path.join(exp, "logs"), exist_ok=True)
   args_file = os.path.abspath(os.path.join(exp, "sweep_args.txt"))
   with open(args_file, "w") as f:
-    f.writelines(shlex.join(r.train_args()) + "\n" for r in runs)
+    # The subcommand leads each line: the template runs what the line names (`eval` for a closed-loop
+    # experiment), never a hard-coded `train`.
+    f.writelines(shlex.join([r.command, *r.train_args()]) + "\n" for r in runs)
   lines = open(template).read().splitlines()
   directives = [i for i, line in enumerate(lines) if line.startswith("#SBATCH")]
   if not directives:

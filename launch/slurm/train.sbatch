@@ -1,7 +1,9 @@
 #!/bin/bash
-# One `broncho train` as a multi-node SLURM job: one task per GPU, every GPU of a node visible to every task.
+# One `broncho train` (or `broncho eval`) as a multi-node SLURM job: one task per GPU, every GPU of a node
+# visible to every task.
 #
 #   sbatch launch/slurm/train.sbatch --config experiments/reactive.py:paper --workdir runs/reactive_paper
+#   sbatch launch/slurm/train.sbatch eval --config experiments/closed_loop_phantom.py --workdir runs/cl_phantom
 #   sbatch --nodes=4 launch/slurm/train.sbatch --config ... --workdir ...      # 4 nodes x 8 GPUs = 32 processes
 #   broncho sweep --config experiments/reactive.py:paper --backend slurm   # an array job of this script
 #
@@ -11,9 +13,11 @@
 # the other GPUs and every task would look for its device index in a list of one.
 # A pre-empted or timed-out job re-queued with the same arguments resumes from the work directory's checkpoint.
 #
+# The first argument names the subcommand (train or eval) unless it is an option: then it is `train`.
+#
 # Environment: BRONCHO (the command; default `broncho`), BRONCHO_ROOT (directory the relative paths are under;
 # default the submit directory), SWEEP_ARGS_FILE (array jobs: line SLURM_ARRAY_TASK_ID+1 holds this task's
-# arguments, shell-quoted), BRONCHO_SRUN (the launcher; default `srun --kill-on-bad-exit=1`).
+# subcommand and arguments, shell-quoted), BRONCHO_SRUN (the launcher; default `srun --kill-on-bad-exit=1`).
 #SBATCH --job-name=broncho-train
 #SBATCH --nodes=1
 #SBATCH --ntasks-per-node=8
@@ -34,10 +38,21 @@ if [[ -n "${SWEEP_ARGS_FILE:-}" ]]; then
   # `broncho sweep` wrote the line with shlex.join: every word is quoted, nothing in it expands.
   eval "args=($line)"
 fi
-usage="usage: sbatch $0 --config experiments/FILE.py[:arg] --workdir DIR [--config.k=v ...]"
+usage="usage: sbatch $0 [train|eval] --config experiments/FILE.py[:arg] --workdir DIR [--config.k=v ...]"
 (( ${#args[@]} )) || { echo "$usage" >&2; exit 2; }
+# A sweep's line names its run's subcommand (a closed-loop experiment's runs are `broncho eval`, not
+# training); by hand, a bare option list trains.
+subcommand=train
+if [[ "${args[0]}" != -* ]]; then
+  subcommand=${args[0]}
+  args=("${args[@]:1}")
+fi
+case "$subcommand" in
+  train|eval) ;;
+  *) echo "unknown subcommand '$subcommand' (train or eval)" >&2; echo "$usage" >&2; exit 2 ;;
+esac
 
-echo "broncho train ${args[*]} on ${SLURM_JOB_NUM_NODES:-1} node(s), ${SLURM_NTASKS:-1} task(s)" >&2
+echo "broncho $subcommand ${args[*]} on ${SLURM_JOB_NUM_NODES:-1} node(s), ${SLURM_NTASKS:-1} task(s)" >&2
 # Word splitting of the two variables is intended (a launcher and a command with their own arguments).
 # shellcheck disable=SC2086
-${BRONCHO_SRUN-srun --kill-on-bad-exit=1} ${BRONCHO:-broncho} train "${args[@]}"
+${BRONCHO_SRUN-srun --kill-on-bad-exit=1} ${BRONCHO:-broncho} "$subcommand" "${args[@]}"

@@ -206,3 +206,69 @@ def test_tpu_vm_sh_gives_every_worker_its_index():
                         "/mnt/runs/r"], cwd=ROOT, env=env, check=True, capture_output=True, text=True).stdout
   ids = sorted(int(m) for m in re.findall(r"JAX_PROCESS_ID=(\d+)", out))
   assert ids == [0, 1, 2, 3] and out.count("JAX_NUM_PROCESSES=4") == 4
+
+
+EVAL_EXPERIMENT = '''
+import ml_collections
+
+def get_config(arg=None):
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+  c.world = ml_collections.ConfigDict({"trees": [1000]})
+  c.methods = [{"name": "expert", "kind": "expert"}]
+  return c
+
+def sweep(arg=None):
+  return [{"seed": 0}, {"seed": 1}]
+'''
+
+# Writes the subcommand and arguments it was called with into the run's work directory.
+RECORD_ARGS = textwrap.dedent('''
+  import json, os, sys
+  args = sys.argv[1:]
+  workdir = args[args.index("--workdir") + 1]
+  json.dump(args, open(os.path.join(workdir, "argv.json"), "w"))
+''')
+
+
+@pytest.fixture()
+def eval_runs(tmp_path):
+  path = tmp_path / "closed_loop_toy.py"
+  path.write_text(EVAL_EXPERIMENT)
+  runs = ls.expand(str(path), base=str(tmp_path / "sweep"))
+  assert [r.command for r in runs] == ["eval", "eval"]
+  return runs
+
+
+def test_every_backend_runs_the_subcommand_its_sweep_entry_names(eval_runs, tmp_path):
+  """A closed-loop experiment's runs are `broncho eval` on every backend: local, SLURM, Kubernetes."""
+  fake = tmp_path / "record.py"
+  fake.write_text(RECORD_ARGS)
+  status = ls.run_local(eval_runs, command=[sys.executable, str(fake)])
+  assert [s["returncode"] for s in status] == [0, 0]
+  for run in eval_runs:
+    assert json.load(open(os.path.join(run.workdir, "argv.json"))) == ["eval", *run.train_args()]
+  script, _ = ls.write_slurm(eval_runs, root=str(tmp_path))
+  for run in eval_runs:
+    env = dict(os.environ, SLURM_ARRAY_TASK_ID=str(run.index), BRONCHO_SRUN="", BRONCHO="printf %s\\n")
+    out = subprocess.run(["bash", script], env=env, capture_output=True, text=True, check=True).stdout
+    assert out.splitlines() == ["eval", *run.train_args()]
+  paths, _ = ls.write_k8s(eval_runs, "reg/broncho:1")
+  for run, path in zip(eval_runs, paths):
+    (job,) = yaml.safe_load(open(path))["spec"]["replicatedJobs"]
+    (container,) = job["template"]["spec"]["template"]["spec"]["containers"]
+    assert container["command"] + container["args"] == ["broncho", "eval", *run.train_args()]
+
+
+def test_train_sbatch_by_hand_trains_unless_told_otherwise(tmp_path):
+  """`sbatch train.sbatch --config ...` trains; `sbatch train.sbatch eval --config ...` evaluates; any other
+  subcommand is refused before anything is launched."""
+  env = dict(os.environ, BRONCHO_SRUN="", BRONCHO="printf %s\\n", BRONCHO_ROOT=str(tmp_path))
+  env.pop("SWEEP_ARGS_FILE", None)
+  args = ["--config", "experiments/reactive.py:tiny", "--workdir", "runs/r"]
+  sbatch = os.path.join(ROOT, "launch/slurm/train.sbatch")
+  for lead, expected in (([], "train"), (["eval"], "eval"), (["train"], "train")):
+    out = subprocess.run(["bash", sbatch, *lead, *args], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.splitlines() == [expected, *args]
+  bad = subprocess.run(["bash", sbatch, "export", *args], env=env, capture_output=True, text=True)
+  assert bad.returncode == 2 and "unknown subcommand 'export'" in bad.stderr and not bad.stdout
