@@ -5,6 +5,10 @@ The engine is JAX's own multi-controller runtime: the same program runs in every
 a Kubernetes indexed job, or explicit JAX_COORDINATOR_ADDRESS), so one host needs nothing. The mesh is 1-D
 ('data'): on a 2-D mesh with the batch on one axis, depthwise-conv weight gradients were seen multiplied by
 the other axis size, so the batch is always sharded over every mesh axis.
+
+Batches go in as each process's own rows (`put_batch`) and evaluation outputs come back the same way
+(`host_rows`): every process reads a disjoint share of the data, train and eval alike, and a task that
+scores an eval set combines the shares with `gather_hosts`.
 """
 from __future__ import annotations
 
@@ -12,6 +16,7 @@ import os
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec as P
 
 DATA_AXIS = "data"
@@ -90,6 +95,28 @@ def put_batch(batch, mesh: Mesh):
     return jax.make_array_from_process_local_data(sharding, x)
 
   return jax.tree.map(put, batch)
+
+
+def host_rows(tree, mesh: Mesh):
+  """The inverse of `put_batch`: this process's rows of arrays sharded over 'data', as numpy.
+
+  `jax.device_get` of such an array fails with several processes (most of its rows live on devices this
+  process cannot address), and a replicated output would hand every process all rows where its host-side
+  labels and masks hold only its own.
+  """
+  if jax.process_count() == 1:
+    return jax.tree.map(np.asarray, jax.device_get(tree))
+  local = multihost_utils.global_array_to_host_local_array(tree, mesh, P(DATA_AXIS))
+  return jax.tree.map(np.asarray, local)
+
+
+def gather_hosts(tree):
+  """Host arrays of equal shapes from every process, concatenated along axis 0 in process order (every
+  process gets all of them). Eval shares are padded to equal lengths (`valid` marks the real rows), so
+  gather the padded arrays with their masks and filter afterwards."""
+  if jax.process_count() == 1:
+    return tree
+  return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
 
 
 def check_batch_size(global_batch: int, mesh: Mesh) -> int:

@@ -64,7 +64,10 @@ def build(config, task):
   # The state is donated: its buffers become the next state's (an in-place optimizer update instead of a
   # fresh ~4 x params bytes each step; the paper-size step at batch 32 measured 24.7 -> 27.9 samples/s).
   train_step = jax.jit(step_fn, out_shardings=(rep, rep), donate_argnums=0)
-  eval_step = jax.jit(eval_fn)
+  # Eval outputs are per-example rows, sharded like the batch that made them: each process takes back its own
+  # rows (distributed.host_rows). Without a declared sharding the output lands wherever XLA puts it, and with
+  # several processes most of it on devices this process cannot read.
+  eval_step = jax.jit(eval_fn, out_shardings=distributed.batch_sharding(mesh))
   return graphdef, state, train_step, eval_step, mesh, len(specs)
 
 
@@ -136,12 +139,19 @@ def train(config, workdir: str, task, progress: bool = True, stop_after: int | N
 
 
 def evaluate(task, config, state, eval_step, mesh, n_rep: int) -> dict:
-  """Runs the task's evaluations (per replica); names come back as eval/<name>/<metric>[/replicaI]."""
+  """Runs the task's evaluations (per replica); names come back as eval/<name>/<metric>[/replicaI].
+
+  The task's `eval_fn` takes this process's rows of a batch and returns the outputs of those rows (numpy):
+  every process calls it as often as the others (a collective step), and a task that reads a share of its
+  eval set per process combines the shares itself (`distributed.gather_hosts`).
+  """
+  def eval_fn(s):
+    return lambda batch: distributed.host_rows(eval_step(s, distributed.put_batch(batch, mesh)), mesh)
+
   if n_rep == 1:
-    return task.evaluate(config, lambda batch: jax.device_get(eval_step(state, distributed.put_batch(batch, mesh))))
+    return task.evaluate(config, eval_fn(state))
   out: dict[str, Any] = {}
   for i in range(n_rep):
-    rep_state = state_lib.unstack_state(state, i)
-    res = task.evaluate(config, lambda b, s=rep_state: jax.device_get(eval_step(s, distributed.put_batch(b, mesh))))
+    res = task.evaluate(config, eval_fn(state_lib.unstack_state(state, i)))
     out.update({f"{k}/replica{i}": v for k, v in res.items()})
   return out

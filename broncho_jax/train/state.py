@@ -25,6 +25,8 @@ class Task(Protocol):
 
   def loss(self, model: nnx.Module, batch: dict, rng: jax.Array, train: bool) -> tuple[jax.Array, dict]: ...
 
+  # Per-example arrays (leading axis = the batch): the trainer shards them like the batch and hands each
+  # process its own rows back.
   def eval_outputs(self, model: nnx.Module, batch: dict) -> dict: ...
 
 

@@ -9,6 +9,8 @@ import numpy as np
 import optax
 from flax import nnx
 
+from broncho_jax.train import distributed
+
 
 class ToyNet(nnx.Module):
   def __init__(self, rngs: nnx.Rngs, channels: int = 4, classes: int = 3, dropout: float = 0.2):
@@ -48,7 +50,9 @@ class ToyTask:
     return loss, {"accuracy": jnp.mean(jnp.argmax(logits, -1) == batch["y"])}
 
   def eval_outputs(self, model, batch):
-    return {"pred": jnp.argmax(model(batch["x"], False), -1)}
+    logits = model(batch["x"], False)
+    return {"pred": jnp.argmax(logits, -1),
+            "loss": optax.softmax_cross_entropy_with_integer_labels(logits, batch["y"])}
 
   def train_iterator(self, config, local_batch, process_index, process_count):
     ds = grain.MapDataset.source(make_data()).shuffle(seed=config.seed).repeat()
@@ -56,10 +60,14 @@ class ToyTask:
     return iter(ds)
 
   def evaluate(self, config, eval_fn):
-    data = make_data(48, seed=1)
+    # As the real tasks: each process scores a disjoint share of the eval set (its rows come back from
+    # eval_fn aligned with its own labels), then the shares are combined into one score of the whole set.
+    data = make_data(48, seed=1)[jax.process_index()::jax.process_count()]
     batch = {k: np.stack([d[k] for d in data]) for k in data[0]}
-    pred = eval_fn(batch)["pred"]
-    return {"eval/toy/accuracy": float(np.mean(pred == batch["y"]))}
+    out = eval_fn(batch)
+    correct, loss = distributed.gather_hosts((out["pred"] == batch["y"], out["loss"]))
+    return {"eval/toy/accuracy": float(np.mean(correct)), "eval/toy/loss": float(np.mean(loss)),
+            "eval/toy/n": int(len(loss))}
 
 
 def toy_config(steps: int = 6) -> ml_collections.ConfigDict:

@@ -16,6 +16,7 @@ import optax
 from flax import nnx
 
 from broncho_jax.metrics import offline
+from broncho_jax.train import distributed
 
 
 class ReactiveTask:
@@ -79,7 +80,7 @@ class ReactiveTask:
       cfg.mixture = list(ev.mixture)
       split = ev.get("split", "val")
       cfg.val_fraction = float(ev.get("val_fraction", cfg.val_fraction))
-      preds, accs, kept = [], [], []
+      preds, accs, valids, kept = [], [], [], []
       try:
         batches = pipeline.make_pipeline(cfg, train=False, split=split)
       except ValueError as e:  # e.g. a small corpus whose trajectories all fell on the train side
@@ -90,16 +91,22 @@ class ReactiveTask:
           break
         valid = batch.pop("valid")
         res = eval_fn({k: batch[k] for k in ("obs", "goal")})
-        preds.append(np.asarray(res["pred"])[valid])
-        accs.append(batch["acceptable"][valid])
+        preds.append(np.asarray(res["pred"]))
+        accs.append(batch["acceptable"])
+        valids.append(valid)
         kept.append((batch["obs"], batch["goal"], valid))
       if not preds:
         continue
-      pred, acc = np.concatenate(preds), np.concatenate(accs)
+      # Each process read its own share of the set (padded to equal lengths, every host the same batches):
+      # the scores are of the whole set, not of process 0's share.
+      pred, acc, valid = distributed.gather_hosts((np.concatenate(preds), np.concatenate(accs),
+                                                   np.concatenate(valids)))
+      pred, acc = pred[valid], acc[valid]
+      local_acc = np.concatenate([a[v] for a, v in zip(accs, valids)])
       res = offline.multilabel_prf(pred, acc)
       res["chance_accuracy"] = offline.chance_accuracy(acc)
       res.update(offline.switch_scores(pred, acc))
-      res["accuracy_shuffled_goal"] = _shuffled_goal_accuracy(eval_fn, kept, acc)
+      res["accuracy_shuffled_goal"] = _shuffled_goal_accuracy(eval_fn, kept, local_acc)
       out.update({f"eval/{name}/{k}": v for k, v in res.items()})
     return out
 
@@ -108,7 +115,7 @@ def _shuffled_goal_accuracy(eval_fn, kept, acceptable: np.ndarray, seed: int = 0
   """Accuracy when every observation is paired with another instance's goal (a fixed permutation of the whole
   eval set), scored against the true acceptable sets. Close to `accuracy`: the policy barely reads its goal
   (it flies by the frame alone), which offline accuracy cannot show and closed-loop flights pay for at every
-  switch and bifurcation."""
+  switch and bifurcation. With several processes each permutes its own share and the hits are summed."""
   goals = np.concatenate([g[v] for _, g, v in kept])
   perm = np.random.default_rng(seed).permutation(len(goals))
   preds, start = [], 0
@@ -119,7 +126,9 @@ def _shuffled_goal_accuracy(eval_fn, kept, acceptable: np.ndarray, seed: int = 0
     preds.append(np.asarray(eval_fn({"obs": obs, "goal": swapped})["pred"])[valid])
     start += n
   pred = np.concatenate(preds)
-  return float(acceptable[np.arange(len(pred)), pred].mean())
+  hits = acceptable[np.arange(len(pred)), pred]
+  total = distributed.gather_hosts(np.asarray([[hits.sum(), hits.size]], np.int64)).sum(axis=0)
+  return float(total[0] / total[1])
 
 
 class GNMTask(ReactiveTask):

@@ -24,6 +24,7 @@ from flax import nnx
 from broncho_jax.models import diffusion
 from broncho_jax.models import dit as dit_lib, vae as vae_lib
 from broncho_jax.metrics.ssim import ssim_batch
+from broncho_jax.train import distributed
 
 
 class VAETask:
@@ -62,17 +63,19 @@ class VAETask:
       except ValueError as e:  # a tiny corpus whose trajectories all fell on the train side
         logging.warning("skipping eval %s: %s", name, e)
         continue
-      psnrs, ssims = [], []
+      psnrs, ssims, valids = [], [], []
       for i, batch in enumerate(batches):
         if ev.get("max_batches") and i >= int(ev.max_batches):
           break
         res = eval_fn({"obs": batch["obs"]})
-        psnrs.append(np.asarray(res["psnr"])[batch["valid"]])
-        ssims.append(np.asarray(res["ssim"])[batch["valid"]])
+        psnrs.append(np.asarray(res["psnr"]))
+        ssims.append(np.asarray(res["ssim"]))
+        valids.append(batch["valid"])
       if psnrs:
-        out.update({f"eval/{name}/psnr": float(np.mean(np.concatenate(psnrs))),
-                    f"eval/{name}/ssim": float(np.mean(np.concatenate(ssims))),
-                    f"eval/{name}/n": int(sum(len(p) for p in psnrs))})
+        # Every process's share (padded to equal lengths), so the scores are of the whole split.
+        psnr, ssim, valid = distributed.gather_hosts(tuple(np.concatenate(x) for x in (psnrs, ssims, valids)))
+        out.update({f"eval/{name}/psnr": float(np.mean(psnr[valid])), f"eval/{name}/ssim": float(np.mean(ssim[valid])),
+                    f"eval/{name}/n": int(valid.sum())})
     return out
 
 
@@ -218,7 +221,7 @@ class DiTTask:
       batches = wmi.eval_dataset(sources, batch_size=int(ev.get("batch_size", config.input.batch_size)),
                                  shard_index=jax.process_index(), shard_count=jax.process_count(),
                                  shuffle_seed=int(config.seed))
-      rows = {"loss": [], "loss_shuffled": [], "t": []}
+      rows = {"loss": [], "loss_shuffled": [], "t": [], "valid": []}
       for i, batch in enumerate(batches):
         if ev.get("max_batches") and i >= int(ev.max_batches):
           break
@@ -233,11 +236,15 @@ class DiTTask:
         res = eval_fn({"latents": batch["latents"], "actions": batch["actions"], "noise": noise, "t": t,
                        "actions_shuffled": batch["actions"][order]})
         for k in ("loss", "loss_shuffled"):
-          rows[k].append(np.asarray(res[k])[valid])
-        rows["t"].append(t[valid])
+          rows[k].append(np.asarray(res[k]))
+        rows["t"].append(t)
+        rows["valid"].append(valid)
       if not rows["t"]:
         continue
-      loss, shuf, t_all = (np.concatenate(rows[k]) for k in ("loss", "loss_shuffled", "t"))
+      # Every process's share (padded to equal lengths, `valid` marks real windows): scores of the whole split.
+      loss, shuf, t_all, valid = distributed.gather_hosts(
+          tuple(np.concatenate(rows[k]) for k in ("loss", "loss_shuffled", "t", "valid")))
+      loss, shuf, t_all = loss[valid], shuf[valid], t_all[valid]
       res = {"eps_loss": float(loss.mean()), "eps_loss_shuffled_actions": float(shuf.mean()),
              "action_gap": float(shuf.mean() - loss.mean()), "n": int(len(loss))}
       for lo, hi in ((0, T // 4), (T // 4, T // 2), (T // 2, T)):
