@@ -109,6 +109,75 @@ def test_sharded_train_step_equals_single_device(tmp_path):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)
 
 
+MODEL_SCRIPT = r"""
+import os, sys, json
+sys.path.insert(0, os.getcwd())
+import jax, numpy as np
+from broncho_jax import configs
+from broncho_jax.train import distributed, loop, tasks
+name, out = sys.argv[1], sys.argv[2]
+if name == "reactive":
+  cfg = configs.load_config("experiments/reactive.py:tiny")
+else:
+  cfg = configs.load_config("experiments/world_model.py:tiny")
+  cfg.model.latent_shape = [4, 6, 4]   # no VAE run: the DiT alone, on latents of this shape
+cfg.input.batch_size = 8
+# Adam's first steps move each weight by about lr * sign(grad): parameters equal up to sign would pass a
+# gradient scaled wrong on one mesh. With eps far above |grad| the step is ~lr * grad, so they must agree.
+cfg.opt.eps = 1.0
+rng = np.random.default_rng(0)
+if name == "reactive":
+  p = int(cfg.model.context_size) + 1
+  def batch():
+    action = rng.integers(0, 7, 8).astype(np.int32)
+    return {"obs": rng.integers(0, 255, (8, p, 64, 85, 3), dtype=np.uint8),
+            "goal": rng.integers(0, 255, (8, 64, 85, 3), dtype=np.uint8), "action": action,
+            "acceptable": np.eye(7, dtype=bool)[action] | (rng.random((8, 7)) < 0.3)}
+else:
+  h = int(cfg.input.horizon)
+  def batch():
+    return {"latents": rng.standard_normal((8, h + 1, *cfg.model.latent_shape)).astype(np.float32),
+            "actions": rng.integers(0, 7, (8, h)).astype(np.int32)}
+batches = [batch(), batch()]
+res = {}
+for n in (1, 8):
+  cfg.num_devices = n
+  _, state, train_step, _, mesh, _ = loop.build(cfg, tasks.get_task(cfg.task))
+  ms = []
+  for b in batches:
+    state, m = train_step(state, distributed.put_batch(b, mesh))
+    ms.append({k: float(v) for k, v in jax.device_get(m).items()})
+  res[n] = {"metrics": ms, "params": [np.asarray(x).tolist() for x in jax.tree.leaves(jax.device_get(state.params))],
+            "model_state": [np.asarray(x).tolist() for x in jax.tree.leaves(jax.device_get(state.model_state))
+                            if not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)]}
+json.dump(res, open(out, "w"))
+"""
+
+
+@pytest.mark.parametrize("model", ["reactive", "dit"])
+def test_sharded_train_step_of_the_real_models_equals_single_device(tmp_path, model):
+  """The tiny reactive agent (EfficientNet with the production depthwise custom_vjp, BatchNorm over the
+  batch, the transformer) and the tiny DiT: two whole train steps on 8 fake CPU devices equal one device in
+  parameters, model state (batch statistics) and metrics."""
+  script = tmp_path / "run.py"
+  script.write_text(MODEL_SCRIPT)
+  # Both meshes in one process with the same flags; no LLVM optimisation: the compiles dominate this test
+  # (the partitioning under test happens before the backend, the same at any optimisation level).
+  env = dict(os.environ, JAX_PLATFORMS="cpu",
+             XLA_FLAGS="--xla_force_host_platform_device_count=8 --xla_backend_optimization_level=0")
+  out = tmp_path / "out.json"
+  subprocess.run([sys.executable, str(script), model, str(out)], check=True, env=env, cwd=os.getcwd(), timeout=600)
+  res = json.load(open(out))
+  one, eight = res["1"], res["8"]
+  assert len(one["params"]) == len(eight["params"]) > 10
+  for a, b in zip(one["params"] + one["model_state"], eight["params"] + eight["model_state"]):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+  for a, b in zip(one["metrics"], eight["metrics"]):
+    assert a.keys() == b.keys()
+    for k in a:
+      assert a[k] == pytest.approx(b[k], rel=1e-5, abs=1e-6), k
+
+
 MULTI_SCRIPT = r"""
 import os, sys, json
 sys.path.insert(0, os.getcwd())
