@@ -107,7 +107,8 @@ def train(config, workdir: str, task, progress: bool = True, stop_after: int | N
   if ckpt.latest_step() is not None:
     state = ckpt.restore(ckpt_lib.abstract_like(state), train_iter)
     start = int(np.asarray(state.step).reshape(-1)[0])
-  writer = metrics_lib.MetricWriter(workdir, tensorboard=bool(tc.get("tensorboard", True)))
+  # Rows a killed run logged after its last checkpoint are of steps it trains again: the writer drops them.
+  writer = metrics_lib.MetricWriter(workdir, tensorboard=bool(tc.get("tensorboard", True)), start_step=start)
   total = int(tc.steps)
   bar = metrics_lib.Progress(total, start, desc=f"train {getattr(task, 'name', '')}", enabled=progress)
   acc, last, t0 = [], {}, time.perf_counter()

@@ -1,6 +1,9 @@
 """A tiny task for testing the shared training core: conv + depthwise conv + BatchNorm + dropout classifier."""
 from __future__ import annotations
 
+import os
+import time
+
 import grain
 import jax
 import jax.numpy as jnp
@@ -57,6 +60,9 @@ class ToyTask:
   def train_iterator(self, config, local_batch, process_index, process_count):
     ds = grain.MapDataset.source(make_data()).shuffle(seed=config.seed).repeat()
     ds = ds[process_index::process_count].batch(local_batch, drop_remainder=True)
+    delay = float(os.environ.get("BRONCHO_TOY_BATCH_DELAY", "0"))
+    if delay:   # a slow reader: a trainer process that a test can kill between two steps
+      ds = ds.map(lambda batch: (time.sleep(delay), batch)[1])
     return iter(ds)
 
   def evaluate(self, config, eval_fn):

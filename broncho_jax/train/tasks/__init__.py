@@ -13,9 +13,11 @@ _TASKS = {
 
 
 def get_task(name: str):
-  if name not in _TASKS:
-    raise ValueError(f"unknown task {name!r}; known: {sorted(_TASKS)}")
-  module, _, cls = _TASKS[name].partition(":")
+  """The task `name` of the registry, or `package.module:Class` for one outside it (a test's toy task, which a
+  real `broncho train` process, killed and resumed, must be able to load as it loads the registered ones)."""
+  if name not in _TASKS and ":" not in name:
+    raise ValueError(f"unknown task {name!r}; known: {sorted(_TASKS)} (or package.module:Class)")
+  module, _, cls = _TASKS.get(name, name).partition(":")
   return getattr(importlib.import_module(module), cls)()
 
 
