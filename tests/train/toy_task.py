@@ -1,6 +1,9 @@
 """A tiny task for testing the shared training core: conv + depthwise conv + BatchNorm + dropout classifier."""
 from __future__ import annotations
 
+import os
+import time
+
 import grain
 import jax
 import jax.numpy as jnp
@@ -8,6 +11,8 @@ import ml_collections
 import numpy as np
 import optax
 from flax import nnx
+
+from broncho_jax.train import distributed
 
 
 class ToyNet(nnx.Module):
@@ -48,18 +53,27 @@ class ToyTask:
     return loss, {"accuracy": jnp.mean(jnp.argmax(logits, -1) == batch["y"])}
 
   def eval_outputs(self, model, batch):
-    return {"pred": jnp.argmax(model(batch["x"], False), -1)}
+    logits = model(batch["x"], False)
+    return {"pred": jnp.argmax(logits, -1),
+            "loss": optax.softmax_cross_entropy_with_integer_labels(logits, batch["y"])}
 
   def train_iterator(self, config, local_batch, process_index, process_count):
     ds = grain.MapDataset.source(make_data()).shuffle(seed=config.seed).repeat()
     ds = ds[process_index::process_count].batch(local_batch, drop_remainder=True)
+    delay = float(os.environ.get("BRONCHO_TOY_BATCH_DELAY", "0"))
+    if delay:   # a slow reader: a trainer process that a test can kill between two steps
+      ds = ds.map(lambda batch: (time.sleep(delay), batch)[1])
     return iter(ds)
 
   def evaluate(self, config, eval_fn):
-    data = make_data(48, seed=1)
+    # As the real tasks: each process scores a disjoint share of the eval set (its rows come back from
+    # eval_fn aligned with its own labels), then the shares are combined into one score of the whole set.
+    data = make_data(48, seed=1)[jax.process_index()::jax.process_count()]
     batch = {k: np.stack([d[k] for d in data]) for k in data[0]}
-    pred = eval_fn(batch)["pred"]
-    return {"eval/toy/accuracy": float(np.mean(pred == batch["y"]))}
+    out = eval_fn(batch)
+    correct, loss = distributed.gather_hosts((out["pred"] == batch["y"], out["loss"]))
+    return {"eval/toy/accuracy": float(np.mean(correct)), "eval/toy/loss": float(np.mean(loss)),
+            "eval/toy/n": int(len(loss))}
 
 
 def toy_config(steps: int = 6) -> ml_collections.ConfigDict:
