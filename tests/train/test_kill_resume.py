@@ -57,7 +57,7 @@ sys.exit(cli.main(sys.argv[1:]))
 def _trainer(tmp_path, workdir, entry=("-m", "broncho_jax.cli"), **env) -> subprocess.Popen:
   cmd = [sys.executable, *entry, "train", "--config", str(tmp_path / "toy_exp.py"), "--workdir", str(workdir),
          "--no-progress"]
-  full_env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT, **env)
+  full_env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT, BRONCHO_TASK_MODULES="tests.train.toy_task", **env)
   full_env.pop("XLA_FLAGS", None)
   log = open(f"{workdir}.log", "ab")
   return subprocess.Popen(cmd, cwd=ROOT, env=full_env, stdout=log, stderr=subprocess.STDOUT)
@@ -161,3 +161,12 @@ def test_metrics_reader_skips_a_truncated_last_line_and_a_resumed_writer_drops_l
   path.write_text(json.dumps(rows[0]) + "\n{broken\n" + json.dumps(rows[1]) + "\n")
   with pytest.raises(ValueError, match=r"metrics.jsonl:2"):
     metrics.read_metrics(str(tmp_path))
+
+
+def test_a_task_outside_the_registry_loads_only_from_a_listed_module(monkeypatch):
+  from broncho_jax.train import tasks
+  monkeypatch.delenv(tasks.EXTRA_TASK_MODULES_ENV, raising=False)
+  with pytest.raises(ValueError, match="BRONCHO_TASK_MODULES"):
+    tasks.get_task("tests.train.toy_task:ToyTask")      # a run's config.json cannot import what it names
+  monkeypatch.setenv(tasks.EXTRA_TASK_MODULES_ENV, "tests.train.toy_task")
+  assert type(tasks.get_task("tests.train.toy_task:ToyTask")).__name__ == "ToyTask"
