@@ -12,6 +12,9 @@ import ml_collections
 from broncho_jax.configs import parse_config_arg
 from broncho_jax.constants import HELDOUT_PHANTOM_SEED
 
+# Run directories a config names unless told otherwise; one that is not there is skipped with a warning when the
+# experiment runs (a method's run: that method; the VAE or DiT run: the critic, which summary.json then reports
+# off), so `broncho eval` works before every model has been trained.
 DEFAULT_RUNS = {"reactive": "runs/reactive_small", "gnm": "runs/gnm_small", "vae": "runs/vae_small",
                 "dit": "runs/world_model_small"}
 

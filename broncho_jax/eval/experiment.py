@@ -94,13 +94,27 @@ def make_method(spec, critic=None):
   raise ValueError(f"unknown method kind {kind!r}; use expert, reactive, gnm or ours")
 
 
-def load_critic(config):
-  """The world-model critic named by config.critic (VAE + DiT run directories), or None."""
+def load_critic(config) -> tuple[Any, dict[str, Any]]:
+  """(the world-model critic named by config.critic (VAE + DiT run directories) or None, the summary's
+  `critic` entry). A run that is not there turns the critic off with a warning, as a missing method's run
+  skips that method: the configs name default run directories (configs/closed_loop.py), and an experiment
+  without a trained world model still flies every method, ours without its critic."""
   c = config.get("critic", None)
-  if not c or not c.get("dit_workdir"):
-    return None
+  dit, vae = (c.get("dit_workdir", "") or "", c.get("vae_workdir", "") or "") if c else ("", "")
+  info: dict[str, Any] = {"enabled": False, "dit_workdir": dit, "vae_workdir": vae}
+  if not dit:
+    info["reason"] = "no dit_workdir configured"
+    return None, info
+  # The VAE may be left empty (the DiT run's config names its own); one that is named must be there.
+  missing = [f"{name}: no trained run at {d!r}" for name, d in (("dit", dit), ("vae", vae))
+             if (d or name == "dit") and not restore.is_run_dir(d)]
+  if missing:
+    info["reason"] = "; ".join(missing)
+    logging.warning("critic off: %s", info["reason"])
+    return None, info
   from broncho_jax.export import critic as critic_export
-  return critic_export.load_critic(c.vae_workdir, c.dit_workdir, **dict(c.get("options", {})))
+  critic = critic_export.load_critic(vae or None, dit, **dict(c.get("options", {})))
+  return critic, {**info, "enabled": True}
 
 
 def run_experiment(config, workdir: str) -> dict[str, Any]:
@@ -108,9 +122,11 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
   with open(os.path.join(workdir, "config.json"), "w") as f:
     f.write(config.to_json_best_effort(indent=2))
   world, t0 = config.world, time.time()
-  critic = load_critic(config)
+  critic, critic_info = load_critic(config)
   records: list[metrics.TrialRecord] = []
   skipped, sources, calls = [], {}, {}
+  if "reason" in critic_info and critic_info["dit_workdir"]:  # named but not there: said beside the methods
+    skipped.append(f"critic: {critic_info['reason']}")
   for tree_seed in world.tree_seeds:
     tree = airway_gen.tree_for(world.species, int(tree_seed))
     targets = _targets(world, tree)
@@ -149,5 +165,6 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
              "skipped": sorted(set(skipped)), "figures": figures,
              "methods": {m: {k: v.get("mean") for k, v in agg.items()} for m, agg in report["aggregate"].items()}}
   summary["decision_sources"], summary["strategic_calls"] = sources, calls
+  summary["critic"] = critic_info
   stats.write_json(os.path.join(workdir, "summary.json"), summary)
   return summary

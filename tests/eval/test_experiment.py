@@ -10,10 +10,14 @@ from tests.runtime.conftest import make_tiny_run
 def test_tiny_experiment_writes_tables_and_plots(tmp_path):
   run = make_tiny_run(str(tmp_path / "run"))
   cfg = configs.load_config(f"experiments/closed_loop_phantom.py:tiny,reactive={run},gnm={tmp_path}/missing,"
-                            f"dit=,max_steps=15")
+                            f"dit={tmp_path}/no_world_model,vae=,max_steps=15")
   cfg.world.targets = ["RB1", "LB10"]
   out = experiment.run_experiment(cfg, str(tmp_path / "exp"))
-  assert out["skipped"] == [f"gnm: no trained run at '{tmp_path}/missing'"]
+  # A missing critic run is skipped as a missing method's run is (the README's example names neither)
+  assert out["skipped"] == [f"critic: dit: no trained run at '{tmp_path}/no_world_model'",
+                            f"gnm: no trained run at '{tmp_path}/missing'"]
+  summary = json.load(open(tmp_path / "exp" / "summary.json"))
+  assert summary["critic"]["enabled"] is False and "no_world_model" in summary["critic"]["reason"]
   assert set(out["methods"]) == {"expert", "vint", "ours"}
   report = json.load(open(tmp_path / "exp" / "closed_loop.json"))
   assert len(report["trials"]) == 6 and {c["b"] for c in report["comparisons"]} == {"vint", "expert"}
@@ -22,3 +26,14 @@ def test_tiny_experiment_writes_tables_and_plots(tmp_path):
   assert out["decision_sources"]["ours"]  # the hierarchy logged where its decisions came from
   for path in out["figures"].values():
     assert os.path.getsize(path) > 1000
+
+
+def test_missing_critic_runs_turn_the_critic_off(tmp_path, caplog):
+  cfg = configs.load_config(f"experiments/closed_loop_phantom.py:tiny,dit={tmp_path}/wm,vae={tmp_path}/vae")
+  critic, info = experiment.load_critic(cfg)
+  assert critic is None and info["enabled"] is False
+  assert info["reason"] == f"dit: no trained run at '{tmp_path}/wm'; vae: no trained run at '{tmp_path}/vae'"
+  assert "critic off" in caplog.text
+  cfg = configs.load_config("experiments/closed_loop_phantom.py:tiny,dit=")  # none configured: off, no warning
+  assert experiment.load_critic(cfg) == (None, {"enabled": False, "dit_workdir": "", "vae_workdir": "runs/vae_small",
+                                                "reason": "no dit_workdir configured"})
