@@ -3,7 +3,8 @@
 Per trial, as the paper's Methods define them: success = the final subgoal was switched at the planned
 endpoint without a wrong-branch entry on the way; a wrong-branch entry (the tip more than `entry_mm` inside
 a branch that is not on the planned route) ends the trial, and the last on-route branch is its endpoint;
-maximum generation reached (along the route); action count (switch included); endpoint position.
+maximum generation reached along the route (`sim.planner.route_generation`, as `broncho run` counts it);
+action count (switch included); endpoint position.
 Frames of every step are kept (optional) for SSIM against the expert's final views.
 """
 from __future__ import annotations
@@ -14,7 +15,7 @@ from typing import Callable
 import numpy as np
 
 from broncho_jax.actions import NUM_ACTIONS
-from broncho_jax.sim import env as env_lib
+from broncho_jax.sim import env as env_lib, planner
 from broncho_jax.sim.tree import AirwayTree
 
 # policy(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8, active (B,) bool) -> actions (B,) int, or
@@ -84,11 +85,12 @@ def run_trials(tree: AirwayTree, targets: list[str], policy: Policy, *, history:
       if keep_frames:
         frames[i].append(obs["image"][i])
       pos = np.asarray(obs["position"][i], np.float64)
-      branch = env.single.tree.branches[_containing(env, pos)]
-      if branch.id in routes[i]:
-        max_gen[i] = max(max_gen[i], branch.generation)
+      branch = _containing(env, pos)
+      gen = planner.route_generation(tree, routes[i], branch)
+      if gen is not None:
+        max_gen[i] = max(max_gen[i], gen)
         endpoints[i] = pos
-      elif _depth_in_branch(tree, branch.id, pos) > entry_mm:
+      elif _depth_in_branch(tree, branch, pos) > entry_mm:
         wrong[i], active[i] = True, False
         continue
       if info["done"][i]:

@@ -142,6 +142,16 @@ class ControlLoop:
     gen = getattr(self.robot, "generation", None)
     return int(gen()) if callable(gen) else -1
 
+  def _max_generation(self, best: int | None) -> int:
+    """The summary's max_generation after this cycle: the deepest generation *on the planned route* (a
+    simulated robot's `route_generation`, sim.planner.route_generation -- the eval harness's definition); a flight
+    starts at 0 (the trachea); -1 throughout for a robot that cannot tell (a real one)."""
+    gen = getattr(self.robot, "route_generation", None)
+    if not callable(gen):
+      return -1
+    g = gen()
+    return max(0 if best is None else best, -1 if g is None else int(g))
+
   def _dwell(self, until: float, watchdog: Watchdog) -> None:
     """Wait out the window; heartbeats keep the link checked (and the watchdog fed) while nothing moves."""
     while not self.estop.triggered:
@@ -197,9 +207,10 @@ class ControlLoop:
     self.history.clear()
     j, encoded_goal, held_since = 0, -1, None
     cycles = holds = refusals = consecutive_holds = consecutive_refusals = strategic_holds = 0
-    max_gen, finished, stop_reason = self._generation(), False, ""
+    max_gen, finished, stop_reason = self._max_generation(None), False, ""
     sources: dict[str, int] = {}
     infer_s, cycle_s = [], []
+    llm_wait_s = 0.0
     watchdog = Watchdog(self.estop, self.watchdog_s).start()
     aborted = False
     try:
@@ -241,6 +252,9 @@ class ControlLoop:
         t2 = time.perf_counter()
         action, source, info = self._decide(cycles, frame, goal, j, logits, topk, t_s)
         t3 = time.perf_counter()
+        # The robot holds while an LLM answer is awaited; the strategic agent reports each answer's latency (the
+        # eval harness sums the same field, eval/hierarchy.py).
+        llm_wait_s += float(info.get("llm_latency_s") or 0.0)
         if action is None:     # the strategic agent's "no action": nothing moves, look again shortly
           encoded_goal = self._undo(undo)
           held_since = t_s if held_since is None else held_since
@@ -290,7 +304,7 @@ class ControlLoop:
         consecutive_refusals = 0
         sources[source] = sources.get(source, 0) + 1
         gen = self._generation()
-        max_gen = max(max_gen, gen)
+        max_gen = self._max_generation(max_gen)
         timings = {"capture": (t1 - t0) * 1e3, "infer": (t2 - t1) * 1e3, "decide": (t3 - t2) * 1e3,
                    "execute": (t4 - t3) * 1e3}
         infer_s.append(t2 - t1)
@@ -337,6 +351,8 @@ class ControlLoop:
                "refusals": refusals, "no_action_cycles": strategic_holds, "sources": sources, "aborted": aborted,
                "duration_s": round(self.clock.now() - start, 3),       # on the loop's clock (simulated or real)
                "wall_s": round(time.perf_counter() - wall_start, 3),
+               # The LLM answers' latencies: a simulated provider's are simulated, not slept (not in duration_s)
+               "llm_wait_s": round(llm_wait_s, 3),
                "latency_ms": {"infer_p50": percentile_ms(infer_s, 50), "infer_p95": percentile_ms(infer_s, 95),
                               "cycle_p50": percentile_ms(cycle_s, 50), "cycle_p95": percentile_ms(cycle_s, 95)}}
     if self.recorder is not None:

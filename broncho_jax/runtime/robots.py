@@ -120,7 +120,12 @@ class SimRobot:
     return bool(self.world.env.reached)
 
   def generation(self) -> int:
+    """The generation of the branch holding the tip, on the route or not (the recorded step's field)."""
     return int(self.world.env.generation())
+
+  def route_generation(self) -> int | None:
+    """The tip's generation while on the planned route, else None: what the summary's max_generation counts."""
+    return self.world.env.route_generation()
 
   def pose(self) -> np.ndarray:
     return self.world.pose()

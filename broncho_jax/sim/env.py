@@ -122,6 +122,10 @@ class BronchoEnv:
   def generation(self) -> int:
     return self.tree.branches[min(self.branch_id(), len(self.tree) - 1)].generation
 
+  def route_generation(self) -> int | None:
+    """The tip's generation if its branch is on the plan's route, else None (planner.route_generation)."""
+    return planner.route_generation(self.tree, self.plan.route, min(self.branch_id(), len(self.tree) - 1))
+
   def breath_scale(self, step: int) -> float:
     """Airway scale at a step: 1 + A sin(2 pi t / T) with t the simulated clock."""
     phase = 2 * np.pi * step * self.cfg.seconds_per_step / self.cfg.respiration_period_s

@@ -68,6 +68,14 @@ class Plan:
     return set(np.unique(np.asarray(self.path.branch)[: int(self.path.count)]).tolist())
 
 
+def route_generation(tree: AirwayTree, route: set[int], branch: int) -> int | None:
+  """What one step of a flight adds to its *maximum generation*: the generation of the branch holding the tip
+  when that branch is on the planned route (trachea = 0), None off it -- a tip that strays into a deeper branch
+  beside the route has not reached that generation toward the target. The one definition of the eval harness
+  (eval/closed_loop.py) and the runtime's summary (SimRobot.route_generation); a flight starts at 0."""
+  return int(tree.branches[branch].generation) if branch in route else None
+
+
 def path_arrays(tree: AirwayTree, terminal_branch: int, cfg: PlanConfig = PlanConfig()) -> oracle_lib.PathArrays:
   """The centerline from the trachea start to the terminal branch, padded to MAX_PATH_SAMPLES."""
   line = tree.centerline(tree.path_to(terminal_branch), cfg.spacing_mm)

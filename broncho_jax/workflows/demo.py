@@ -95,7 +95,7 @@ def _records(flights: list[dict], experts) -> list:
         target=e.target, method="ours (runtime)", success=bool(f["reached"]), max_generation=int(f["max_generation"]),
         actions=np.asarray(acts), target_generation=e.terminal_generation, frames=ep["observation/image"],
         endpoint_mm=ep["observation/pose"][-1, :3], compute_s=float(f.get("wall_s", 0.0)),
-        llm_wait_s=float(f.get("llm_wait_s", 0.0))))
+        llm_wait_s=float(f["llm_wait_s"])))   # the LLM answers' latencies the runtime summary sums (simulated here)
   return metrics.attach_expert(out)
 
 

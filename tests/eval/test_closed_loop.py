@@ -2,6 +2,8 @@ import numpy as np
 
 from broncho_jax.actions import Action
 from broncho_jax.eval import closed_loop, policies
+from broncho_jax.sim import planner
+from broncho_jax.sim.scene import containing_segment
 
 
 def test_switch_spam_ends_trials_without_success(small_tree):
@@ -15,12 +17,35 @@ def test_switch_spam_ends_trials_without_success(small_tree):
   assert s["trials"] == 2 and s["success"] == 0 and s["mean_generation"] == 0.0
 
 
+class _Watched:
+  """A policy that notes the tip's position before each of its decisions (and the environment, to read the
+  last one after the trial)."""
+
+  def __init__(self, policy):
+    self.policy, self.positions = policy, []
+
+  def bind(self, env):
+    self.env = env
+
+  def __call__(self, o, g, a):
+    self.positions.append(np.asarray(self.env.states.position)[0])
+    return self.policy(o, g, a)
+
+
 def test_random_policy_runs_and_keeps_frames(small_tree):
-  res = closed_loop.run_trials(small_tree, ["RB4"], policies.random_policy(0), max_steps=25, keep_frames=True)
+  watched = _Watched(policies.random_policy(0))
+  res = closed_loop.run_trials(small_tree, ["RB4"], watched, max_steps=25, keep_frames=True)
   (r,) = res
   assert r.actions <= 25 and r.frames.shape[0] == r.actions + 1
   assert r.frames.dtype == np.uint8 and r.frames.shape[1:] == (64, 85, 3)
-  assert r.max_generation >= 0 and r.terminal_generation >= 3
+  assert r.terminal_generation >= 3
+  # Its max generation is the deepest on-route generation among the poses it flew through (planner's rule).
+  env = watched.env
+  route = env.plans[0].route
+  gens = [planner.route_generation(small_tree, route, min(int(containing_segment(env.single.scene, p)),
+                                                          len(small_tree) - 1))
+          for p in watched.positions + [np.asarray(env.states.position)[0]]]
+  assert r.max_generation == max([0] + [g for g in gens if g is not None])
 
 
 def test_held_rows_do_not_move_and_do_not_count(small_tree):

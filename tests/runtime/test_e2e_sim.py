@@ -8,6 +8,7 @@ import os
 import numpy as np
 import pytest
 
+from broncho_jax import actions as A
 from broncho_jax.runtime import ControlLoop, Decision, load_bundle, run_bundle
 from broncho_jax.runtime.cameras import SimCamera
 from broncho_jax.runtime.loop import FakeClock
@@ -16,6 +17,7 @@ from broncho_jax.runtime.robots import SimRobot, SimWorld
 from broncho_jax.runtime.run import teleop_session
 from broncho_jax.runtime.teleop import ScriptedKeys
 from broncho_jax.formats import recorded
+from broncho_jax.sim import planner
 from data_pipeline import build, pipeline
 
 
@@ -26,12 +28,14 @@ def test_run_bundle_records_an_episode_the_pipeline_reads(mem_bundle, tmp_path, 
   line = json.loads(out.getvalue().strip().splitlines()[-1])
   assert list(line)[:4] == ["reached", "actions", "max_generation", "episode_dir"]
   assert line == json.loads(json.dumps(summary))
-  assert line["actions"] == 5 and line["reached"] is False and line["max_generation"] >= 0
+  assert line["actions"] == 5 and line["reached"] is False
   assert line["holds"] == 0, "simulated frames must pass the frame checks"
   err = capsys.readouterr().err
   assert "\r" in err and "step    5 |" in err                  # the live status line
   ep = recorded.read_episode(line["episode_dir"])
   assert len(ep["action"]) == 5 and ep["target"] == "RB1" and ep["source"] == "runtime"
+  # Five steps (10 mm at most) from the start stay in the trachea, generation 0, on every route.
+  assert line["max_generation"] == 0 and ep["generation"].tolist() == [0] * 5
   assert ep["observation/image"].shape == (5, 64, 85, 3) and np.isfinite(ep["observation/pose"]).all()
   with open(os.path.join(line["episode_dir"], RUNTIME_LOG)) as f:
     log = [json.loads(x) for x in f]
@@ -66,7 +70,9 @@ def bundle(mem_bundle):
   return load_bundle(mem_bundle)
 
 
-def test_the_loop_flies_the_simulated_scope_to_the_target(bundle, tmp_path):
+def test_the_loop_plumbing_with_the_oracle_in_place_of_the_policy(bundle, tmp_path):
+  """The oracle decides every action (the bundle's logits are ignored): proves the loop, robot, camera, recorder
+  and summary carry a whole flight to the target, not that a policy flies one."""
   world = SimWorld("RB1")
   plan = world.env.plan
   terminal = world.tree.branches[plan.terminal_branch].generation
@@ -80,6 +86,36 @@ def test_the_loop_flies_the_simulated_scope_to_the_target(bundle, tmp_path):
   assert len(ep["action"]) == summary["actions"] and ep["subgoal_index"][-1] == plan.num_subgoals - 1
   final = np.linalg.norm(np.asarray(world.env.state.position) - plan.subgoal_positions[-1])
   assert final <= 4.0
+
+
+class Always:
+  def __init__(self, action):
+    self.action = action
+
+  def step(self, ctx):
+    return Decision(self.action, "script")
+
+
+def test_max_generation_counts_only_the_planned_route(bundle):
+  """`broncho run`'s max_generation is the eval harness's (sim.planner.route_generation): a tip that strays
+  into a deeper branch off the route has not reached that generation (a failed RB1 flight once reported 9)."""
+  from broncho_jax.sim import kinematics, pose as pose_lib
+  world = SimWorld("RB1")
+  stray = world.env.plan_for("LB10")
+  pts, branch = np.asarray(stray.path.points), np.asarray(stray.path.branch)[: int(stray.path.count)]
+  k = int(np.flatnonzero(branch == stray.terminal_branch).mean())      # mid-way down LB10's own segment
+  world.env.state = kinematics.initial_state(pts[k], pose_lib.look_rotation(pts[k + 3] - pts[k]))
+  world.stepped(world.env.observe())
+  robot = SimRobot(world)
+  deep = world.tree.branches[stray.terminal_branch].generation
+  assert stray.terminal_branch not in world.env.plan.route and robot.generation() == deep >= 4
+  loop = ControlLoop(bundle, robot, SimCamera(world), world.goals, strategic=Always(A.Action.LEFT), dwell_s=0.0,
+                     clock=FakeClock(), max_steps=3, status=False)
+  summary = loop.run()
+  assert summary["actions"] == 3 and robot.generation() == deep     # bends: the tip stayed where it was
+  assert summary["max_generation"] == 0                             # the start: nothing on the route since
+  assert robot.route_generation() is None and planner.route_generation(world.tree, world.env.plan.route,
+                                                                       world.env.branch_id()) is None
 
 
 def test_keyboard_teleop_records_a_demonstration(tmp_path):

@@ -63,8 +63,10 @@ class _Strategic:
 
   def step(self, ctx):
     self.contexts.append(ctx)
-    if ctx.step in (5, 6):
+    if ctx.step == 5:
       return Decision(None, "hold", {"pending": True})
+    if ctx.step == 6:   # the answer came: its latency is what the robot waited (simulated, not slept)
+      return Decision(None, "hold", {"plan": [R], "llm_latency_s": 42.25})
     return Decision(R, "llm", {"why": "test"}) if ctx.step % 2 == 0 else Decision(ctx.reactive_action, "reactive")
 
 
@@ -79,6 +81,8 @@ def test_strategic_decisions_are_executed_as_returned_and_none_moves_nothing(tmp
   assert [int(a) for a in robot.executed] == [F, R, F, R, F, R]
   assert summary["sources"] == {"reactive": 3, "llm": 3} and summary["no_action_cycles"] == 2
   assert summary["duration_s"] == 1.0 and strategic.resets == 1     # two 0.5 s looks, no dwell (0 s)
+  assert summary["llm_wait_s"] == 42.25            # what the demo's report reads as the time waiting for the LLM
+  assert summary["max_generation"] == -1           # a robot that cannot tell (not the simulator)
   ctx = strategic.contexts[3]
   assert ctx.reactive_action == F and list(ctx.topk[:1]) == [F] and ctx.target == "RB1"
   assert ctx.terminal_generation == 5 and ctx.history_frames.shape == (4, 64, 85, 3)
