@@ -1,5 +1,7 @@
-"""A small PyTorch re-implementation of ViNT's and GNM's networks: the import parity tests' reference and the
-PyTorch eager baseline that `broncho bench policy` times beside ours (`bench_torch`).
+"""A small PyTorch re-implementation of ViNT's and GNM's networks: the PyTorch eager baseline that `broncho bench
+policy` times beside ours (`bench_torch`), and the frame of the import parity tests, which put efficientnet_pytorch's
+own EfficientNet-B0 (ViNT's library, the `torch` extra) in place of this module's (tests/models/test_models.py); a
+test holds this module's B0 to the library's (tests/models/test_bench_policy.py).
 
 Written from the public layouts (efficientnet_pytorch, torchvision's MobileNetV2, visualnav-transformer), with
 their state_dict names, so that a state_dict made here has the keys and shapes a released checkpoint has.
@@ -92,7 +94,14 @@ class EfficientNet(nn.Module):
     return F.silu(self._bn1(self._conv_head(x)))
 
   def pooled(self, x):
-    return F.adaptive_avg_pool2d(self.extract_features(x), 1).flatten(1)
+    return pooled(self, x)
+
+
+def pooled(encoder, x):
+  """ViNT's encoding of a frame: the encoder's feature map, average-pooled (`_dropout` is the identity in eval).
+  Any encoder with `extract_features`: this module's EfficientNet or efficientnet_pytorch's, which the parity
+  tests swap in."""
+  return F.adaptive_avg_pool2d(encoder.extract_features(x), 1).flatten(1)
 
 
 class PositionalEncoding(nn.Module):
@@ -142,9 +151,9 @@ class ViNT(nn.Module):
   def forward(self, obs, goal, mask=None):
     """obs (B, 3(P+1), H, W) frames stacked oldest first, goal (B, 3, H, W)."""
     g = goal if self.late else torch.cat([obs[:, 3 * self.context:], goal], 1)
-    g = self.compress_goal_enc(self.goal_encoder.pooled(g)).unsqueeze(1)
+    g = self.compress_goal_enc(pooled(self.goal_encoder, g)).unsqueeze(1)
     frames = torch.cat(torch.split(obs, 3, dim=1), 0)   # time-major batch, as ViNT
-    o = self.compress_obs_enc(self.obs_encoder.pooled(frames))
+    o = self.compress_obs_enc(pooled(self.obs_encoder, frames))
     o = o.reshape(self.context + 1, -1, o.shape[-1]).transpose(0, 1)
     return self.action_predictor(self.decoder(torch.cat([o, g], 1), mask))
 

@@ -1,4 +1,5 @@
-"""Import of ViNT and GNM PyTorch weights (robodhruv/visualnav-transformer's state_dict layout) into our modules.
+"""Import of ViNT and GNM PyTorch weights (robodhruv/visualnav-transformer's state_dict layout) into our modules,
+and of efficientnet_pytorch's EfficientNet (ViNT's encoders) on its own (`import_efficientnet`).
 
 What is converted, and how:
 - convs: NCHW/OIHW -> NHWC/HWIO; 1x1 convs (O, I, 1, 1) -> dot kernels (I, O); depthwise (C, 1, k, k) -> (k, k, C);
@@ -39,7 +40,7 @@ from broncho_jax.models.mobilenet import MobileNetV2
 from broncho_jax.models.reactive import ActionHead, ReactiveAgent, ReactiveConfig
 
 # Registered in the torch modules but never part of the forward we reproduce.
-_IGNORED = (r"\._fc\.", r"^decoder\.sa_layer\.", r"num_batches_tracked$", r"^dist_predictor\.")
+_IGNORED = (r"(^|\.)_fc\.", r"^decoder\.sa_layer\.", r"num_batches_tracked$", r"^dist_predictor\.")
 
 
 @dataclasses.dataclass
@@ -168,6 +169,16 @@ def import_mbconv(block: MBConv, sd: Mapping[str, Any], prefix: str = "") -> Imp
   c = _Copier(to_numpy(sd))
   _mbconv(c, block, prefix)
   return c.report(strict=False, kept_init=[])
+
+
+def import_efficientnet(encoder: EfficientNet, sd: Mapping[str, Any], prefix: str = "",
+                        strict: bool = True) -> ImportReport:
+  """An efficientnet_pytorch `EfficientNet` (what ViNT's encoders are, `EfficientNet.from_name(...)`; keys
+  `{prefix}_conv_stem.weight`, `{prefix}_blocks.N.*`, `{prefix}_conv_head.weight`) into `encoder`; its `_fc`
+  classifier is ignored. Build `encoder` with `padding_size=(224, 224)` for the library's static pads."""
+  c = _Copier(to_numpy(sd))
+  _efficientnet(c, encoder, prefix)
+  return c.report(strict, [])
 
 
 def import_action_head(head: ActionHead, sd: Mapping[str, Any], strict: bool = False) -> ImportReport:

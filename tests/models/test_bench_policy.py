@@ -95,6 +95,27 @@ def test_the_torch_baseline_computes_what_ours_does(torch):
   np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-4)
 
 
+def test_the_torch_baselines_efficientnet_is_the_librarys(torch):
+  """The baseline's B0 (bench/torch_reference.py) is efficientnet_pytorch's, ViNT's library: the library's
+  random-init state_dict loads into it strictly (the same names and shapes) and gives the same features."""
+  enet = pytest.importorskip("efficientnet_pytorch", exc_type=ImportError)
+  from broncho_jax.bench import torch_reference
+  x = torch.from_numpy(np.random.default_rng(5).uniform(-1, 1, (2, 3, 64, 85)).astype(np.float32))
+  # Not width 0.25: there the library's first block (8 -> 8 channels, stride 1) has no identity skip, since it
+  # compares its decoded stride [1] with 1; this module's (and ours) has one. Width 0.5 has no such block.
+  for cin, width in ((3, 1.0), (6, 0.5)):
+    lib = enet.EfficientNet.from_name("efficientnet-b0", in_channels=cin, width_coefficient=width)
+    lib = torch_reference.calibrate_batchnorm(lib, x.repeat(1, cin // 3, 1, 1))
+    ours = torch_reference.EfficientNet(cin, width)
+    ours.load_state_dict(lib.state_dict(), strict=True)
+    with torch.no_grad():
+      want = lib.extract_features(x.repeat(1, cin // 3, 1, 1))
+      got = ours.eval().extract_features(x.repeat(1, cin // 3, 1, 1))
+    assert want.shape == (2, torch_reference.round_filters(1280, width), 2, 2)
+    assert_input_dependent(want.mean((2, 3)).numpy(), atol=1e-5)
+    np.testing.assert_allclose(got.numpy(), want.numpy(), rtol=1e-3, atol=1e-4)   # swish kernels differ in rounding
+
+
 def test_benchmark_policy_times_the_torch_baseline_beside_ours(torch):
   out = bench_policy.benchmark_policy("tiny", stream_steps=3, train_steps=1, batch=2, torch_reference=True)
   assert set(out) == KEYS | TORCH_KEYS and out["torch_version"] == torch.__version__

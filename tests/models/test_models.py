@@ -279,8 +279,36 @@ def tref():
   return torch, torch_reference
 
 
+@pytest.fixture(scope="module")
+def enet(tref):
+  """efficientnet_pytorch, the library ViNT's encoders are (`EfficientNet.from_name`); the `torch` extra."""
+  return pytest.importorskip("efficientnet_pytorch", exc_type=ImportError)
+
+
 def _nchw(torch, x):
   return torch.from_numpy(np.asarray(x).transpose(0, 3, 1, 2).copy())
+
+
+def test_torch_parity_efficientnet_pytorch_b0(tref, enet):
+  """efficientnet_pytorch's B0 as `from_name` builds it (random init, no weight download; BN statistics measured,
+  as `calibrate_batchnorm` says why) imported into ours: the same feature map and pooled features at our frame
+  size, through the library's static 224x224 pads."""
+  torch, ref = tref
+  x = np.random.default_rng(4).uniform(-1, 1, (2, H, W, 3)).astype(np.float32)
+  torch.manual_seed(0)
+  tnet = ref.calibrate_batchnorm(enet.EfficientNet.from_name("efficientnet-b0"), _nchw(torch, x))
+  ours = E.EfficientNet(E.EfficientNetConfig(padding_size=(224, 224)), rngs=nnx.Rngs(0))
+  rep = TI.import_efficientnet(ours, tnet.state_dict())
+  assert not rep.unused and {"_fc.weight", "_fc.bias"} <= set(rep.ignored)
+  ours.eval()
+  with torch.no_grad():
+    fmap = tnet.extract_features(_nchw(torch, x))
+    pooled = tnet._avg_pooling(fmap).flatten(1).numpy()
+  fmap = fmap.numpy().transpose(0, 2, 3, 1)
+  assert fmap.shape == (2, 2, 2, 1280)          # the static pads' 2x2 (SAME would give 2x3)
+  assert_input_dependent(pooled, atol=1e-4)
+  np.testing.assert_allclose(_run(ours, x), fmap, rtol=1e-3, atol=1e-4)
+  np.testing.assert_allclose(_run(ours, x, method="features"), pooled, rtol=1e-3, atol=1e-4)
 
 
 @pytest.mark.parametrize("mask", ["full", "causal"])
@@ -302,9 +330,13 @@ def test_torch_parity_transformer_head_paper_size(tref, mask):
 
 
 @pytest.mark.parametrize("cin,cout,k,s,hw", [(24, 40, 5, 2, (15, 21)), (40, 40, 5, 1, (8, 11))])
-def test_torch_parity_one_mbconv_block(tref, cin, cout, k, s, hw):
+def test_torch_parity_one_mbconv_block(tref, enet, cin, cout, k, s, hw):
+  """One of efficientnet_pytorch's MBConvBlocks (B0's global parameters, static pads for a 56x56 stage)."""
   torch, ref = tref
-  tblock = ref.randomize_batchnorm(ref.MBConvBlock(cin, cout, k, s, 6, image_size=56)).eval()
+  _, params = enet.utils.get_model_params("efficientnet-b0", None)
+  args = enet.utils.BlockArgs(num_repeat=1, kernel_size=k, stride=s, expand_ratio=6, input_filters=cin,
+                              output_filters=cout, se_ratio=0.25, id_skip=True)
+  tblock = ref.randomize_batchnorm(enet.model.MBConvBlock(args, params, image_size=56)).eval()
   block = E.MBConv(cin, cout, k, s, 6, 0.0, (56, 56), E.EfficientNetConfig(), rngs=nnx.Rngs(0))
   block.eval()
   TI.import_mbconv(block, tblock.state_dict())
@@ -315,15 +347,22 @@ def test_torch_parity_one_mbconv_block(tref, cin, cout, k, s, hw):
 
 
 @pytest.mark.parametrize("fusion", ["early", pytest.param("late", marks=pytest.mark.slow)])
-def test_torch_parity_whole_vint_network(tref, fusion):
-  """The whole ViNT network (paper widths for `early`, a quarter-width backbone for `late` to save time)."""
+def test_torch_parity_whole_vint_network(tref, enet, fusion):
+  """The whole ViNT network with efficientnet_pytorch's encoders, as ViNT builds them (`from_name`, 6 input
+  channels for the early-fusion goal encoder); paper widths for `early`, a half-width backbone for `late` to
+  save time (not a quarter: there the library's first block has no identity skip, ours has, see
+  test_bench_policy.py)."""
   torch, ref = tref
-  width = 1.0 if fusion == "early" else 0.25
+  width = 1.0 if fusion == "early" else 0.5
   rng = np.random.default_rng(2)
   obs = rng.uniform(-1, 1, (2, 2, H, W, 3)).astype(np.float32)
   goal = rng.uniform(-1, 1, (2, H, W, 3)).astype(np.float32)
   t_obs = torch.cat([_nchw(torch, obs[:, 0]), _nchw(torch, obs[:, 1])], 1)
-  tnet = ref.calibrate_batchnorm(ref.ViNT(context=1, width=width, late=fusion == "late"), t_obs, _nchw(torch, goal))
+  torch.manual_seed(0)    # the random init, whichever tests ran before (some inits barely depend on the input)
+  tnet = ref.ViNT(context=1, width=width, late=fusion == "late")
+  for name, cin in (("obs_encoder", 3), ("goal_encoder", 3 if fusion == "late" else 6)):
+    setattr(tnet, name, enet.EfficientNet.from_name("efficientnet-b0", in_channels=cin, width_coefficient=width))
+  tnet = ref.calibrate_batchnorm(tnet, t_obs, _nchw(torch, goal))
   sd = tnet.state_dict()
   cfg = TI.vint_config_from_state_dict(TI.to_numpy(sd), width=width, normalize=False)
   assert (cfg.context_size, cfg.fusion, cfg.padding_size) == (1, fusion, (224, 224))
