@@ -15,7 +15,7 @@ def test_trigger_at_the_penultimate_bifurcation_once_per_trial():
   g = LLMGuidance(SimulatedProvider(lambda: [0] * 5, simulated_time=True))
   # Terminal segment at generation 5: the penultimate bifurcation leads into generation 4.
   assert [g.should_query(nav(k)) for k in range(7)] == [False] * 4 + [True] * 3
-  assert g.query(FRAME, FRAME, nav(4)).plan is not None
+  assert [int(a) for a in g.query(FRAME, FRAME, nav(4)).plan.actions] == [0] * 5   # the oracle's plan, no errors
   assert not g.should_query(nav(4))
   g.reset()
   assert g.should_query(nav(5))

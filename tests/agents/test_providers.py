@@ -122,7 +122,7 @@ def test_gemini_success_request_shape(server):
 def test_openai_chat_success_request_shape(server):
   server.respond((200, {"choices": [{"message": {"role": "assistant", "content": VALID}}]}, 0))
   result = query(guidance(OpenAIChatProvider(server.url + "/v1", "qwen-vl", json_mode=True)))
-  assert result.plan is not None
+  assert [a.name for a in result.plan.actions] == ["LEFT", "LEFT", "FORWARD", "FORWARD", "UP"]   # VALID's plan
   req = server.requests[0]
   assert req["path"] == "/v1/chat/completions" and req["headers"]["Authorization"] == f"Bearer {SECRET}"
   body = json.loads(req["body"])
@@ -210,7 +210,7 @@ def test_loopback_bypasses_environment_proxy_and_bad_urls_fail_early(server, mon
   monkeypatch.setenv("http_proxy", "http://127.0.0.1:9")
   monkeypatch.setenv("HTTP_PROXY", "http://127.0.0.1:9")
   server.respond((200, gemini_ok(), 0))
-  assert query(guidance(GeminiProvider("g", base_url=server.url))).plan is not None
+  assert len(query(guidance(GeminiProvider("g", base_url=server.url))).plan.actions) == 5   # answered, not proxied
   for bad in ("file:///etc/passwd", "ftp://host", "http://user:pw@host", "http://host/?key=1"):
     with pytest.raises(ValueError, match="base_url"):
       GeminiProvider("g", base_url=bad)

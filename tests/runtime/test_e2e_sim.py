@@ -36,7 +36,10 @@ def test_run_bundle_records_an_episode_the_pipeline_reads(mem_bundle, tmp_path, 
   assert len(ep["action"]) == 5 and ep["target"] == "RB1" and ep["source"] == "runtime"
   # Five steps (10 mm at most) from the start stay in the trachea, generation 0, on every route.
   assert line["max_generation"] == 0 and ep["generation"].tolist() == [0] * 5
-  assert ep["observation/image"].shape == (5, 64, 85, 3) and np.isfinite(ep["observation/pose"]).all()
+  assert ep["observation/image"].shape == (5, 64, 85, 3)
+  pose = ep["observation/pose"]      # unit quaternions, and no step moves the tip more than one 2 mm translation
+  np.testing.assert_allclose(np.linalg.norm(pose[:, 3:], axis=1), 1.0, atol=1e-5)
+  assert (np.linalg.norm(np.diff(pose[:, :3], axis=0), axis=1) <= 2.0 + 1e-3).all()
   with open(os.path.join(line["episode_dir"], RUNTIME_LOG)) as f:
     log = [json.loads(x) for x in f]
   steps = [e for e in log if e["type"] == "step"]

@@ -27,15 +27,20 @@ def _config(data_dir, **overrides):
 
 
 def test_tiny_reactive_run_trains_and_evaluates(data_dir, tmp_path):
-  res = loop.train(_config(data_dir), str(tmp_path), tasks.get_task("reactive"), progress=False)
+  """Long enough to learn something (40 steps; at 20 the cosine schedule has decayed before the head has moved
+  and the held-out accuracy can be 0): the loss falls and the held-out benchmark beats a random action."""
+  cfg = _config(data_dir, **{"train.steps": 40, "input.batch_size": 8, "opt.lr": 2e-3, "train.log_every": 5,
+                             "train.eval_every": 40, "train.ckpt_every": 40})
+  res = loop.train(cfg, str(tmp_path), tasks.get_task("reactive"), progress=False)
   rows = metrics.read_metrics(str(tmp_path))
-  evals = [r for r in rows if "eval/phantom_heldout/accuracy" in r]
-  assert evals and 0.0 <= evals[-1]["eval/phantom_heldout/accuracy"] <= 1.0
-  assert evals[-1]["eval/phantom_heldout/n"] > 0
-  assert 0.0 <= evals[-1]["eval/phantom_heldout/accuracy_shuffled_goal"] <= 1.0
-  assert evals[-1]["eval/phantom_heldout/switch_acceptable"] >= 0
-  assert np.isfinite([r["train/loss"] for r in rows if "train/loss" in r]).all()
-  assert int(res["state"].step) == 4
+  losses = [r["train/loss"] for r in rows if "train/loss" in r]
+  assert len(losses) == 8 and losses[0] > 1.8          # ~log(7) untrained (GOLDEN_LOSS below)
+  assert losses[-1] < 0.8 * losses[0]                   # measured 1.97 -> 1.20
+  ev = [r for r in rows if "eval/phantom_heldout/accuracy" in r][-1]
+  assert ev["eval/phantom_heldout/n"] > 0 and 0.1 < ev["eval/phantom_heldout/chance_accuracy"] < 0.5
+  assert ev["eval/phantom_heldout/accuracy"] >= ev["eval/phantom_heldout/chance_accuracy"] + 0.25
+  assert {"eval/phantom_heldout/accuracy_shuffled_goal", "eval/phantom_heldout/switch_acceptable"} <= set(ev)
+  assert int(res["state"].step) == 40
 
 
 def test_shuffled_goal_accuracy_separates_goal_blind_from_goal_reading_policies():

@@ -76,8 +76,9 @@ def test_vae_task_trains_and_reports_psnr_ssim(vae_run):
   assert int(res["state"].step) == 2
   rows = metrics.read_metrics(workdir)
   ev = [r for r in rows if "eval/val/psnr" in r][-1]
-  assert ev["eval/val/n"] > 0 and np.isfinite(ev["eval/val/psnr"]) and -1.0 <= ev["eval/val/ssim"] <= 1.0
-  assert np.isfinite([r["train/loss"] for r in rows if "train/loss" in r]).all()
+  # Two steps from init: reported, not yet good (that training improves it: the trained world model below).
+  assert ev["eval/val/n"] > 0 and 0.0 < ev["eval/val/psnr"] < 60.0 and -1.0 <= ev["eval/val/ssim"] <= 1.0
+  assert len([r for r in rows if "train/loss" in r]) == 2          # log_every 1
   # The running latent statistics moved off their initial values during training (they are model state).
   assert not np.allclose(np.asarray(res["state"].model_state["latent_std"][...]), 1.0)
 
@@ -87,9 +88,9 @@ def test_dit_task_trains_on_frozen_latents_and_reports_action_sensitivity(dit_ru
   assert int(res["state"].step) == 2
   ev = [r for r in metrics.read_metrics(workdir) if "eval/val/eps_loss" in r][-1]
   assert ev["eval/val/n"] > 0
-  assert np.isfinite([ev["eval/val/eps_loss"], ev["eval/val/eps_loss_shuffled_actions"]]).all()
-  # Near initialisation (adaLN-Zero: eps_pred ~ 0) the loss is close to E[eps^2] = 1.
-  assert 0.5 < ev["eval/val/eps_loss"] < 1.5
+  # Near initialisation (adaLN-Zero: eps_pred ~ 0) the loss is close to E[eps^2] = 1, whatever the actions; that
+  # a trained model reads its actions is test_a_trained_world_model_scores_shuffled_actions_worse.
+  assert 0.5 < ev["eval/val/eps_loss"] < 1.5 and 0.5 < ev["eval/val/eps_loss_shuffled_actions"] < 1.5
 
 
 def test_latent_windows_match_encoding_the_window_source(data_path, vae_run):
@@ -158,3 +159,67 @@ def test_exploration_triplets_become_windows_of_consecutive_frames(tmp_path):
   a = int(got.anchors[1])   # episode 0, anchor frame 2: frames 1..5, actions 2..4
   np.testing.assert_array_equal(got.frames[a - 1:a + 4], eps[0]["_frames"][1:6])
   np.testing.assert_array_equal(got.executed[a:a + 3], eps[0]["action"][2:5])
+
+
+# ------------------------------------------------------------ a world model that has something to learn
+# The blob above drifts the same way whatever the actions; here each executed action moves it (forward grows it,
+# backward shrinks it, the bends shift it; left/right are horizontal, so mirroring swaps them as the input does).
+MOVES = {0: (0, 0, 1.5), 1: (0, 0, 0.67), 2: (0, -10, 1.0), 3: (0, 10, 1.0), 4: (-8, 0, 1.0), 5: (8, 0, 1.0),
+         6: (0, 0, 1.0)}
+
+
+class ActionWorldTestData(tfds_io.StepDatasetBuilder):
+  """Synthetic step dataset whose frames follow the executed actions."""
+
+
+def _action_episode(ep: int, length: int, rng: np.random.Generator) -> dict:
+  yy, xx = np.mgrid[:H, :W]
+  cy, cx, sigma = rng.uniform(20, 44), rng.uniform(25, 60), 150.0
+  executed = rng.integers(0, NUM_ACTIONS, length)
+  img = np.zeros((length, H, W, 3), np.uint8)
+  for i in range(length):
+    blob = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / sigma)
+    img[i] = (np.stack([blob, 0.5 * blob, 1 - blob], -1) * 220 + 10).astype(np.uint8)
+    dy, dx, grow = MOVES[int(executed[i])]
+    cy, cx, sigma = np.clip(cy + dy, 8, H - 8), np.clip(cx + dx, 8, W - 8), np.clip(sigma * grow, 50, 500)
+  return make_episode(img, img[::-1].copy(), executed, executed_action=executed, trajectory_id=f"traj{ep}")
+
+
+@pytest.fixture(scope="module")
+def trained_world_model(tmp_path_factory):
+  """A VAE (100 steps) and a DiT (600 steps) trained on it: about a minute on this 2-core machine."""
+  rng = np.random.default_rng(0)
+  episodes = [_action_episode(e, 12, rng) for e in range(24)]
+  cfg = tfds_io.StepBuilderConfig(name="wm_actions", episodes_fn=lambda: iter(episodes))
+  path = tfds_io.build_step_dataset(ActionWorldTestData, cfg, str(tmp_path_factory.mktemp("wm_action_data"))).data_dir
+  common = [f"input.mixture={_mixture(path)}", f"evals.val.mixture={_mixture(path)}", "input.val_fraction=0.3",
+            "input.batch_size=8", "opt.lr=2e-3"]
+  runs = {}
+  for task, steps, extra in (("vae", 100, ["input.read_threads=0"]),
+                             ("dit", 600, ["opt.warmup_steps=10", "evals.val.batch_size=16",
+                                           "evals.val.max_batches=0"])):
+    spec = "experiments/vae.py:tiny" if task == "vae" else f"experiments/world_model.py:tiny,vae_workdir={runs['vae']}"
+    cfg = configs.load_config(spec)
+    configs.apply_overrides(cfg, common + extra + [f"train.steps={steps}", f"train.log_every={steps // 4}",
+                                                   f"train.eval_every={steps}", f"train.ckpt_every={steps}"])
+    runs[task] = str(tmp_path_factory.mktemp(f"{task}_trained"))
+    loop.train(cfg, runs[task], tasks.get_task(task), progress=False)
+  return path, runs["vae"], runs["dit"]
+
+
+def test_a_trained_world_model_scores_shuffled_actions_worse(trained_world_model):
+  """Another window's actions make the trained DiT's noise prediction worse (measured +8%, in every timestep
+  bucket) and its rollouts further from the true frames (measured 20.0 vs 18.3 dB)."""
+  from broncho_jax.eval.world_model_eval import evaluate_world_model
+  path, vae, dit = trained_world_model
+  vae_ev = [r for r in metrics.read_metrics(vae) if "eval/val/psnr" in r][-1]
+  assert vae_ev["eval/val/psnr"] > 20.0                     # measured 27.5 dB: the latents show the blob
+  rows = metrics.read_metrics(dit)
+  losses = [r["train/loss"] for r in rows if "train/loss" in r]
+  assert losses[-1] < 0.5 * losses[0]
+  ev = [r for r in rows if "eval/val/eps_loss" in r][-1]
+  assert ev["eval/val/n"] >= 32
+  assert ev["eval/val/eps_loss_shuffled_actions"] > 1.03 * ev["eval/val/eps_loss"]
+  assert ev["eval/val/action_gap"] == pytest.approx(ev["eval/val/eps_loss_shuffled_actions"] - ev["eval/val/eps_loss"])
+  res = evaluate_world_model(vae, dit, path, horizon=2, ddim_steps=4, n=16, batch_size=8)
+  assert res["psnr_model_mean"] > res["psnr_shuffled_mean"] + 0.5
