@@ -157,13 +157,13 @@ def test_int8_bundle_runs_the_quantized_step_close_to_float32(tiny_run, tiny_bun
 
 def test_quantize_names_are_the_same_for_cli_export_and_flight_report():
   from broncho_jax import cli
-  from broncho_jax.eval import flight_report
   parser = cli.build_parser()
   for name in PS.QUANTIZATIONS:
     assert parser.parse_args(["export", "--workdir", "w", "--out", "o", "--quantize", name]).quantize == name
-    assert flight_report.build_parser().parse_args(["--run", "r", "--quantize", name]).quantize == name
-  with pytest.raises(SystemExit):
-    parser.parse_args(["export", "--workdir", "w", "--out", "o", "--quantize", "int4"])
+    assert parser.parse_args(["flight-report", "--run", "r", "--quantize", name]).quantize == name
+  for args in (["export", "--workdir", "w", "--out", "o"], ["flight-report", "--run", "r"]):
+    with pytest.raises(SystemExit):
+      parser.parse_args(args + ["--quantize", "int4"])
   tiny = reactive.ReactiveConfig.from_dict(configs.load_config("experiments/reactive.py:tiny").model.to_dict())
   with pytest.raises(ValueError, match="unknown quantization 'int4'"):
     PS.quantized_params(reactive.ReactiveAgent(tiny, rngs=nnx.Rngs(0)), "int4")
