@@ -26,10 +26,11 @@ def flights():
 
 
 def test_relabelling_a_flight_toward_its_own_plan_gives_back_its_labels(flights):
-  _, fl = flights
+  w, fl = flights
   for f in fl:
     take = len(f["action"])
-    labels = relabel._labels(f["plan"], f, take, np.full(take, -1), CFG.max_steps, CFG.env.oracle)
+    # With the scene: the flights were labelled with the wall in view (oracle.wall_guard), the relabels too.
+    labels = relabel._labels(f["plan"], f, take, np.full(take, -1), CFG.max_steps, CFG.env.oracle, w.scene)
     np.testing.assert_array_equal(labels["goal"], f["subgoal"])
     np.testing.assert_array_equal(labels["action"], f["action"])
     np.testing.assert_array_equal(labels["acceptable"], f["acceptable"])

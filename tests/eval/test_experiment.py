@@ -15,7 +15,7 @@ def test_tiny_experiment_writes_tables_and_plots(tmp_path):
   out = experiment.run_experiment(cfg, str(tmp_path / "exp"))
   # A missing critic run is skipped as a missing method's run is (the README's example names neither)
   assert out["skipped"] == [f"critic: dit: no trained run at '{tmp_path}/no_world_model'",
-                            f"gnm: no trained run at '{tmp_path}/missing'"]
+                            f"gnm: no trained run or bundle at '{tmp_path}/missing'"]
   summary = json.load(open(tmp_path / "exp" / "summary.json"))
   assert summary["critic"]["enabled"] is False and "no_world_model" in summary["critic"]["reason"]
   assert set(out["methods"]) == {"expert", "vint", "ours"}

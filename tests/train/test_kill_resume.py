@@ -115,7 +115,8 @@ def _assert_same_run(workdir, reference) -> None:
     assert steps == sorted(set(steps)), key
 
 
-def test_sigkill_mid_run_and_mid_async_save_resume_bit_exact(tmp_path):
+def test_sigkill_mid_run_and_mid_async_save_resume_bit_exact(tmp_path, monkeypatch):
+  monkeypatch.setenv("BRONCHO_TASK_MODULES", "tests.train.toy_task")   # this process restores the runs too
   (tmp_path / "toy_exp.py").write_text(EXPERIMENT)
   (tmp_path / "hold_save.py").write_text(HOLD_SAVE)
   straight, between, saving = tmp_path / "straight", tmp_path / "between", tmp_path / "saving"
@@ -136,8 +137,10 @@ def test_sigkill_mid_run_and_mid_async_save_resume_bit_exact(tmp_path):
   _wait_until(marker.exists, held, saving)
   _kill(held)
   entries = os.listdir(saving / "checkpoints")
-  assert "9" not in entries and any(e.startswith("9.") for e in entries), entries   # 9 is a tmp dir only
-  assert restore.latest_step(str(saving)) == 6 and max(_logged_steps(saving)) > 6
+  # Killed inside the manager's finalize of step 9: orbax's commit thread may or may not have renamed the step's
+  # directory by then (a race inside orbax), so the resumed run starts from 6 or from 9; both must be exact.
+  assert any(e.startswith("9") for e in entries), entries
+  assert restore.latest_step(str(saving)) in (6, 9) and max(_logged_steps(saving)) > 6
   resumed = [(_trainer(tmp_path, w), w) for w in (between, saving)]
   for proc, workdir in [(ref, straight), *resumed]:
     _finish(proc, workdir)
