@@ -5,7 +5,7 @@
   broncho train --config experiments/cyclegan.py:small,data_dir=data,scale=0.5 --workdir runs/cyclegan_small
 
 then the synthetic instances and the quality check (see data_pipeline/synthesis.py and
-broncho_jax/eval/style_transfer_eval.py).
+broncho_jax/eval/style_transfer.py).
 
 Variants (the argument before any comma): `paper` (Zhu et al.: 9 residual blocks, 64 filters, batch 1,
 200 epochs of which the last 100 decay linearly; accelerator scale), `small` (6 blocks, 16 filters, CPU),

@@ -4,7 +4,7 @@ The simulator can render the virtual (CT-like) view of any pose, so every explor
 frame has a ground truth in the target domain: the virtual view at the post-action pose. The synthetic
 instances use the translated post frame as their virtual goal, so the question is whether translation brings
 the frame closer to that view than the untranslated real frame already is. Reported: mean (and standard
-deviation) SSIM (`sim.ssim`, skimage's gaussian-weighted SSIM) and LPIPS (AlexNet, `models.lpips`) of
+deviation) SSIM (`metrics.ssim`, skimage's gaussian-weighted SSIM) and LPIPS (AlexNet, `metrics.lpips`) of
 translated vs true virtual and of raw real vs true virtual, on held-out (validation-side) trajectories, plus
 a PNG grid of real / translated / true virtual.
 

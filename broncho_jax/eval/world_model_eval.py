@@ -2,7 +2,7 @@
 
 For n validation windows (1 context frame .. the DiT's h+1, then `horizon` true future frames and the actions
 executed between them), the DiT rolls out the future latents with few-step DDIM from the true actions; the
-frozen VAE decodes them; PSNR and SSIM (`broncho_jax.sim.ssim`, scikit-image's) against the true frames are
+frozen VAE decodes them; PSNR and SSIM (`broncho_jax.metrics.ssim`, scikit-image's) against the true frames are
 reported per future step k = 1..horizon, beside three references:
   - copy-last: the last context frame repeated (no motion model at all), the baseline to beat;
   - vae: decode(encode(true frame)), the ceiling the VAE leaves the DiT;

@@ -20,7 +20,7 @@ every frame (the loss and the samplers use the future frames only).
 `dtype="bfloat16"`: the blocks compute in bfloat16 (float32 parameters; LayerNorm statistics and attention's
 softmax in float32), the timestep embedding is built in float32 and cast, the predicted noise returns float32.
 
-`make_model_fn(graphdef, state)` returns the pure function the samplers in `broncho_jax.diffusion` call.
+`make_model_fn(graphdef, state)` returns the pure function the samplers in `broncho_jax.models.diffusion` call.
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """The recorder: every runtime session is an episode in the dataset's recorded format.
 
-Steps go through `data_pipeline.recorded.EpisodeWriter` (docs/recorded_format.md), so a session --
+Steps go through `broncho_jax.formats.recorded.EpisodeWriter` (docs/recorded_format.md), so a session --
 autonomous or teleoperated -- is training data as it stands: `broncho data build --dataset user
 --source ROOT` reads it with no conversion. What the dataset schema has no field for goes next to it in
 `runtime.jsonl` (one JSON object per line, ignored by the dataset reader):

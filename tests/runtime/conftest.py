@@ -2,7 +2,7 @@
 
 The run is not trained (tests must stay seconds long): it is the tiny reactive config's initial state with
 its parameters perturbed and its BatchNorm statistics calibrated on a batch of frames, saved exactly where
-and how the trainer saves, so `export_bundle` goes through the real restore path (`eval.policies.load_run`)
+and how the trainer saves, so `export_bundle` goes through the real restore path (`train.restore.load_run`)
 and folding has non-trivial statistics to fold.
 """
 import json

@@ -2,7 +2,7 @@
 
 Imitation with cross-entropy on the expert's action (the paper's L_CE). Evaluation is the offline
 protocol: a prediction is correct if it is in the acceptable set; precision/recall/F1 per benchmark and
-domain (`broncho_jax.eval.offline`). Inputs come from the grain pipeline of `data_pipeline.pipeline`.
+domain (`broncho_jax.metrics.offline`). Inputs come from the grain pipeline of `data_pipeline.pipeline`.
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 `vae`: frames of the step datasets (the policy pipeline with no history: one observation per step, with its
 augmentation), L1 reconstruction + a small KL term; evaluated by reconstruction PSNR and SSIM
-(`broncho_jax.sim.ssim`, scikit-image's definition) on the validation trajectories.
+(`broncho_jax.metrics.ssim`, scikit-image's definition) on the validation trajectories.
 
 `dit`: a trained VAE run (`config.model.vae_workdir`) is restored and frozen; every frame of the training
 split is encoded once up front (`data_pipeline.world_model_input` says why that beats encoding in the step on a
