@@ -31,7 +31,6 @@ import numpy as np
 from tqdm import tqdm
 
 from broncho_jax.formats import recorded
-from broncho_jax.configs.datasets import dataset_path  # noqa: F401  (re-exported)
 from data_pipeline import builders, corpus, generate, schema, tfds_io
 
 GENERATOR_VERSION = "4"   # bump when generation changes what a shard of the same plan contains (2: keyframe subgoals,

@@ -94,10 +94,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
+def _from_variant(cls, table: dict[str, dict[str, Any]], kind: str, variant: str, overrides: dict[str, Any]):
+  """`cls` with the fields of a named variant of `table`, then `overrides` on top."""
+  if variant not in table:
+    raise ValueError(f"unknown {kind} variant {variant!r}; known: {sorted(table)}")
+  return cls(**{**table[variant], **overrides})
+
+
 def reactive_config(variant: str = "paper", **overrides: Any) -> ReactiveConfig:
-  if variant not in VARIANTS:
-    raise ValueError(f"unknown reactive variant {variant!r}; known: {sorted(VARIANTS)}")
-  return ReactiveConfig(**{**VARIANTS[variant], **overrides})
+  return _from_variant(ReactiveConfig, VARIANTS, "reactive", variant, overrides)
 
 
 # --------------------------------------------------------------------------------------------- GNM
@@ -133,9 +138,7 @@ GNM_VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def gnm_config(variant: str = "paper", **overrides: Any) -> GNMConfig:
-  if variant not in GNM_VARIANTS:
-    raise ValueError(f"unknown GNM variant {variant!r}; known: {sorted(GNM_VARIANTS)}")
-  return GNMConfig(**{**GNM_VARIANTS[variant], **overrides})
+  return _from_variant(GNMConfig, GNM_VARIANTS, "GNM", variant, overrides)
 
 
 # ---------------------------------------------------------------------- The VAE of the world model

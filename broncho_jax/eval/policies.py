@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from broncho_jax.formats.bundle import MANIFEST_FILE
 from broncho_jax.train import restore
 
 
@@ -51,7 +52,6 @@ def trained_policy(workdir: str):
 
 # ------------------------------------------------------------------------------------------ exported bundles
 def is_bundle_dir(path: str) -> bool:
-  from broncho_jax.formats.bundle import MANIFEST_FILE
   return bool(path) and os.path.isfile(os.path.join(path, MANIFEST_FILE))
 
 
