@@ -20,6 +20,7 @@ HEAVY = ("flax", "optax", "orbax", "grain", "tensorflow_datasets", "tensorflow",
 SPECS = [f"{name}.py:{v}" for name in ("reactive", "gnm", "vae", "world_model", "cyclegan") for v in
          ("paper", "small", "tiny")]
 SPECS += [f"reactive.py:small,corpus={c}" for c in ("phantom", "phantoms", "phantoms_recovery", "phantoms_relabel")]
+SPECS += ["reactive.py:cpu", "reactive.py:tiny_cpu", "reactive.py:cpu,corpus=phantoms_dense@6+phantoms_relabel@1"]
 SPECS += [f"closed_loop_{name}.py:{v}" for name in ("phantom", "lens", "exvivo", "invivo", "ablations")
           for v in ("small", "paper", "tiny")]
 SPECS += [f"ablation_data_scaling.py:{arm},synthetic=/syn,untranslated=/raw"
@@ -67,7 +68,7 @@ def _tiny_model_config(spec: str):
   return c
 
 
-@pytest.mark.parametrize("spec", ["reactive.py:tiny", "gnm.py:tiny", "vae.py:tiny", "world_model.py:tiny",
+@pytest.mark.parametrize("spec", ["reactive.py:tiny", "reactive.py:tiny_cpu", "gnm.py:tiny", "vae.py:tiny", "world_model.py:tiny",
                                   "cyclegan.py:tiny", "ablation_data_scaling.py:manual"])
 def test_every_training_config_builds_its_model(spec):
   from broncho_jax.train import tasks

@@ -63,12 +63,18 @@ class ReactiveConfig:
   padding_size: tuple[int, int] | None = None   # (224, 224) reproduces ViNT's static pads (imported checkpoints)
   depthwise: str = "auto"         # see EfficientNetConfig
   dtype: str = "float32"          # compute dtype; "bfloat16" keeps float32 parameters and optimizer state
+  # The per-frame encoder: "efficientnet" (B0, the paper's) or "cnn" (models/conv_encoder.py: 3x3 conv stages,
+  # >10x the training samples/s on CPU; its final map is flattened so the token keeps where the lumen is).
+  encoder: str = "efficientnet"
+  cnn_channels: tuple[int, ...] = (24, 48, 96)
+  cnn_strides: tuple[int, ...] = (4, 2, 2)
+  cnn_pool: str = "flatten"       # "flatten" (position kept) or "mean" (global average, as B0)
 
   @classmethod
   def from_dict(cls, d: Mapping[str, Any]) -> "ReactiveConfig":
     """Builds from a plain dict or ConfigDict (lists become tuples; unknown keys are an error)."""
     d = dict(d.to_dict() if hasattr(d, "to_dict") else d)
-    for key in ("mlp_dims", "padding_size"):
+    for key in ("mlp_dims", "padding_size", "cnn_channels", "cnn_strides"):
       if d.get(key) is not None:
         d[key] = tuple(d[key])
     return cls(**d)
@@ -86,10 +92,16 @@ class ReactiveConfig:
     return self.context_size + 2
 
 
-# `paper`: the ViNT-sized network of the paper (P=1); `small`: CPU demos; `tiny`: tests (compiles in seconds).
+# `paper`: the ViNT-sized network of the paper (P=1); `small`: CPU demos with B0; `cpu`: the paper's layout
+# (per-frame encoder, transformer, 7-way head) with the conv encoder, built to train on this CPU (the
+# reference agent); `tiny`/`tiny_cpu`: tests (compile in seconds).
 VARIANTS: dict[str, dict[str, Any]] = {
     "paper": {},
     "small": dict(width=0.5, depth=0.5, d_model=192, num_layers=2, num_heads=4, ff_dim=768),
+    "cpu": dict(encoder="cnn", d_model=128, num_layers=2, num_heads=4, ff_dim=256, mlp_dims=(128, 64, 32),
+                encoder_dropout=0.1),
+    "tiny_cpu": dict(encoder="cnn", cnn_channels=(8, 16), cnn_strides=(4, 4), d_model=32, num_layers=1,
+                     num_heads=2, ff_dim=64, mlp_dims=(32, 16)),
     "tiny": dict(width=0.25, depth=0.25, d_model=32, num_layers=1, num_heads=2, ff_dim=64, mlp_dims=(32, 16)),
 }
 

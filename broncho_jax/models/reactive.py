@@ -1,6 +1,6 @@
 """The short-term reactive agent: ViNT's network with a 7-way action classifier (paper, "Short-term Reactive Agent").
 
-  obs frames o_{i-P..i} --EfficientNet-B0--> pool -> dropout -> Linear(1280, d)  \
+  obs frames o_{i-P..i} --EfficientNet-B0 (or the CPU conv encoder)--> pool -> dropout -> Linear(1280, d)  \
   goal (early: [o_i, v_j] 6 ch; late: v_j alone) --B0--> pool -> dropout -> Linear -> tokens (P+2, d) + sinusoid
   -> L pre-LN transformer layers (exact GELU, packed q/k/v, full or causal mask) -> flatten
   -> Linear(S*d, d) -> 256 -> 128 -> 64 -> 32 (ReLU after each, as ViNT) -> Linear(32, 7) logits (actions.Action).
@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from broncho_jax.models.conv_encoder import ConvEncoder
 from broncho_jax.models.efficientnet import EfficientNet
 from broncho_jax.models.layers import Dense, LayerNorm, compute_dtype, like
 from broncho_jax.configs.model_configs import VARIANTS, ReactiveConfig, reactive_config  # noqa: F401  (re-exported: configs live apart from flax)
@@ -111,6 +112,15 @@ class ActionHead(nnx.Module):
     return self.logits(x).astype(jnp.float32)   # the loss (and the runtime) see float32 logits
 
 
+def build_encoder(cfg: ReactiveConfig, in_channels: int, rngs: nnx.Rngs) -> nnx.Module:
+  """The per-frame encoder the config names; either has `features(x) -> (N, out_channels)`."""
+  if cfg.encoder == "efficientnet":
+    return EfficientNet(cfg.backbone(in_channels), rngs=rngs)
+  if cfg.encoder == "cnn":
+    return ConvEncoder(in_channels, cfg.cnn_channels, cfg.cnn_strides, pool=cfg.cnn_pool, rngs=rngs)
+  raise ValueError(f"encoder must be 'efficientnet' or 'cnn', not {cfg.encoder!r}")
+
+
 class ReactiveAgent(nnx.Module):
   """pi(o_{i-P:i}, v_j) -> logits over the 7 actions. `__call__(obs_BxTxHxWx3, goal_BxHxWx3)`, T = P+1."""
 
@@ -118,8 +128,8 @@ class ReactiveAgent(nnx.Module):
     if cfg.fusion not in ("early", "late"):
       raise ValueError(f"fusion must be 'early' or 'late', not {cfg.fusion!r}")
     self.cfg = cfg
-    self.obs_encoder = EfficientNet(cfg.backbone(3), rngs=rngs)
-    self.goal_encoder = EfficientNet(cfg.backbone(6 if cfg.fusion == "early" else 3), rngs=rngs)
+    self.obs_encoder = build_encoder(cfg, 3, rngs)
+    self.goal_encoder = build_encoder(cfg, 6 if cfg.fusion == "early" else 3, rngs)
     feat = self.obs_encoder.out_channels
     self.obs_drop = nnx.Dropout(cfg.encoder_dropout, rngs=rngs)
     self.goal_drop = nnx.Dropout(cfg.encoder_dropout, rngs=rngs)
