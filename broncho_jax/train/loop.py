@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from broncho_jax.train import accelerator, checkpoint as ckpt_lib
-from broncho_jax.train import distributed, metrics as metrics_lib, optim, state as state_lib
+from broncho_jax.train import distributed, metrics as metrics_lib, optim, restore, state as state_lib
 
 
 def _replica_specs(config) -> list[tuple[int, float]]:
@@ -109,6 +109,9 @@ def train(config, workdir: str, task, progress: bool = True, stop_after: int | N
   if ckpt.latest_step() is not None:
     state = ckpt.restore(ckpt_lib.abstract_like(state), train_iter)
     start = int(np.asarray(state.step).reshape(-1)[0])
+  elif config.get("init_from", ""):
+    # Only a fresh run starts from another run's weights: a resumed one has its own checkpoint.
+    state = distributed.replicate(restore.init_from(state, str(config.init_from), n_rep), mesh)
   # Rows a killed run logged after its last checkpoint are of steps it trains again: the writer drops them.
   writer = metrics_lib.MetricWriter(workdir, tensorboard=bool(tc.get("tensorboard", True)), start_step=start)
   total = int(tc.steps)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import os
 
+import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 from flax import nnx
@@ -76,3 +78,32 @@ def latest_step(workdir: str) -> int | None:
 def history_frames(workdir: str) -> int:
   """The observation history P of a policy run (frames before the current one)."""
   return int(read_config(workdir).model.get("context_size", 1))
+
+
+def init_from(state: state_lib.TrainState, source: str, n_replicas: int = 1) -> state_lib.TrainState:
+  """`state` with the parameters and model state (BatchNorm statistics; EMA reset to them) of the latest
+  checkpoint of run directory `source`: fine-tuning with a fresh optimizer, schedule and step count.
+
+  The source must have built the same network (same parameter tree and shapes): a mismatch is an error that
+  names the first differing entry, never a silent partial load. With replicas every one starts from it.
+  """
+  if not is_run_dir(source):
+    raise FileNotFoundError(f"init_from {source!r}: not a run directory (no {CONFIG_FILE}); "
+                            "a run written by `broncho train` is expected")
+  _, _, _, restored = restore(source)
+  mine = state.params if n_replicas == 1 else jax.tree.map(lambda x: x[0], state.params)
+  for what, ref, got in (("params", mine, restored.params),
+                         ("model_state", state.model_state if n_replicas == 1
+                          else jax.tree.map(lambda x: x[0], state.model_state), restored.model_state)):
+    ref_paths = {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_leaves_with_path(ref)}
+    got_paths = {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_leaves_with_path(got)}
+    for key in sorted(set(ref_paths) | set(got_paths)):
+      a, b = ref_paths.get(key), got_paths.get(key)
+      if a is None or b is None or np.shape(a) != np.shape(b):
+        raise ValueError(f"init_from {source}: {what}{key} is {None if b is None else np.shape(b)} there and "
+                         f"{None if a is None else np.shape(a)} in this run's model (a different network)")
+  params, model_state = restored.params, restored.model_state
+  if n_replicas > 1:
+    params, model_state = (jax.tree.map(lambda x: jnp.stack([x] * n_replicas), t) for t in (params, model_state))
+  return state.replace(params=params, model_state=model_state,
+                       ema=None if state.ema is None else jax.tree.map(jnp.copy, params))

@@ -214,3 +214,29 @@ def test_two_processes_on_loopback_agree_with_one(tmp_path):
                  cwd=os.getcwd(), check=True, timeout=300)
   for a, b in zip(json.load(open(tmp_path / "m.json")), json.load(open(tmp_path / "s.json"))):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=2e-6)
+
+
+def test_init_from_starts_from_a_run_with_a_fresh_optimizer_and_refuses_another_network(tmp_path, monkeypatch):
+  monkeypatch.setenv("BRONCHO_TASK_MODULES", "tests.train.toy_task")   # restoring the source reads its task
+  src_cfg = toy_config(6)
+  src_cfg.task = "tests.train.toy_task:ToyTask"
+  src = loop.train(src_cfg, str(tmp_path / "src"), ToyTask(), progress=False)
+  cfg = toy_config(3)
+  cfg.init_from = str(tmp_path / "src")
+  ft = loop.train(cfg, str(tmp_path / "ft"), ToyTask(), progress=False, stop_after=0)   # no step: the start
+  jax.tree.map(np.testing.assert_array_equal, _params(src), _params(ft))
+  assert int(ft["state"].step) == 0                                   # a fresh schedule
+  assert all(float(np.abs(np.asarray(x)).max()) == 0.0                # and fresh Adam moments
+             for x in jax.tree.leaves(ft["state"].opt_state) if np.asarray(x).dtype.kind == "f")
+  fresh = loop.train(toy_config(3), str(tmp_path / "fresh"), ToyTask(), progress=False, stop_after=0)
+  assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(_params(fresh)),
+                                                       jax.tree.leaves(_params(src))))
+  with pytest.raises(FileNotFoundError, match="not a run directory"):
+    bad = toy_config(3)
+    bad.init_from = str(tmp_path / "nowhere")
+    loop.train(bad, str(tmp_path / "bad"), ToyTask(), progress=False, stop_after=0)
+  wider = toy_config(3)
+  wider.model.channels = 6
+  wider.init_from = str(tmp_path / "src")
+  with pytest.raises(ValueError, match="a different network"):
+    loop.train(wider, str(tmp_path / "wider"), ToyTask(), progress=False, stop_after=0)
