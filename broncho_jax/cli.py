@@ -64,6 +64,9 @@ def _cmd_bench(args) -> int:
   elif args.what == "policy":
     from broncho_jax.bench import policy as bench_policy
     result = bench_policy.benchmark_policy(torch_reference={"auto": None, "on": True, "off": False}[args.torch])
+  elif args.what == "train":
+    from broncho_jax.bench import policy as bench_policy
+    result = bench_policy.benchmark_train_variants(batch=args.batch)
   elif args.what == "runtime":
     from broncho_jax.bench import runtime as bench_runtime
     result = bench_runtime.benchmark_runtime([b for b in args.bundle.split(",") if b], steps=args.steps)
@@ -169,6 +172,22 @@ def _dagger_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--max-steps", type=int, default=250)
   p.add_argument("--seed", type=int, default=0)
 
+def _dagger_loop_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("--config", required=True, help="the reactive training config (round 0's run; --config.x=v ok)")
+  p.add_argument("--workdir", required=True, help="rounds' runs, recordings and dagger.json go here")
+  p.add_argument("--data-dir", required=True, help="where each round's recordings are built as a user dataset")
+  p.add_argument("--rounds", type=int, default=2)
+  p.add_argument("--round-steps", type=int, default=3000, help="fine-tuning steps per round")
+  p.add_argument("--trees", default="1,2,3,4,5,6", help="phantom-family tree seeds flown each round")
+  p.add_argument("--beta", type=float, default=0.5, help="round 1's chance per step of the expert's action")
+  p.add_argument("--beta-decay", type=float, default=0.5, help="beta multiplies by this each round")
+  p.add_argument("--max-steps", type=int, default=300, help="steps per collection flight")
+  p.add_argument("--dagger-weight", type=float, default=1.0, help="mixture weight of each round's recordings")
+  p.add_argument("--eval-targets", default="", help="held-out phantom targets flown after each round "
+                 "(comma-separated; empty: all 17; 'none': no held-out flights)")
+  p.add_argument("--eval-steps", type=int, default=400)
+  p.add_argument("--seed", type=int, default=0)
+
 def _style_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--workdir", required=True, help="CycleGAN training work directory")
   p.add_argument("--explore", required=True, help="built exploration dataset directory")
@@ -209,6 +228,8 @@ _JOBS = {
                       "every action scored against the expert", _flight_report_arguments),
     "dagger": ("broncho_jax.workflows.dagger", "DAgger: a trained agent flies training phantoms, the expert labels "
                "the visited states (recorded episodes)", _dagger_arguments),
+    "dagger-loop": ("broncho_jax.workflows.dagger_loop", "iterated DAgger in one command: rounds of fly -> expert "
+                    "labels -> aggregate -> fine-tune, with closed-loop figures per round", _dagger_loop_arguments),
     "synthesize": ("broncho_jax.workflows.synthesis", "synthetic phantom instances from a trained CycleGAN run",
                    _synth_arguments),
     "style-eval": ("broncho_jax.eval.style_transfer", "CycleGAN translation quality vs the true virtual view "
@@ -316,7 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
     job.set_defaults(fn=_cmd_job)
 
   bench = sub.add_parser("bench", help="benchmarks, JSON on stdout")
-  bench.add_argument("what", choices=("render", "policy", "runtime", "data", "critic", "accelerator"))
+  bench.add_argument("what", choices=("render", "policy", "train", "runtime", "data", "critic",
+                                              "accelerator"))
   bench.add_argument("--bundle", default="", help="runtime: comma-separated bundles (default: the paper-size "
                      "agent exported float32 and int8)")
   bench.add_argument("--steps", type=int, default=100, help="runtime: timed control steps per bundle")
@@ -339,10 +361,10 @@ def main(argv=None) -> int:
     allocator.reexec_with_allocator("broncho_jax.cli", sys.argv[1:])
   parser = build_parser()
   args, unknown = parser.parse_known_args(argv)
-  # `--config.x.y=v` overrides belong to `train` only; anything else unknown is an error as usual.
+  # `--config.x.y=v` overrides belong to the commands that load a config; anything else unknown is an error as usual.
   args.overrides = [u for u in unknown if u.startswith("--config.")]
   rest = [u for u in unknown if not u.startswith("--config.")]
-  if rest or (args.overrides and args.cmd not in ("train", "eval")):
+  if rest or (args.overrides and args.cmd not in ("train", "eval", "dagger-loop")):
     parser.error(f"unrecognized arguments: {' '.join(rest or args.overrides)}")
   global _OUT
   _OUT = sys.stdout

@@ -5,9 +5,11 @@
   broncho train --config experiments/reactive.py:small --workdir runs/reactive_small
 
 Variants (the argument before any comma): `paper` (ViNT-sized, the paper's recipe, accelerator scale),
-`small` (CPU demos), `tiny` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask,
-corpus (phantom | phantoms | phantoms_recovery | phantoms_relabel | phantoms_branches), bench_scale, and
-branches=1 (adds the branch-choice eval on benchmark_branches_heldout), e.g.
+`small` (CPU demos, B0 encoders), `cpu` (the same layout with the conv encoder: the reference agent's),
+`tiny` and `tiny_cpu` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask,
+corpus (phantom | phantoms | phantoms_recovery | phantoms_relabel | phantoms_branches | phantoms_dense, or
+several joined by `+`, each optionally `name@scale` when built at its own scale; weighted by scale), bench_scale, branches=1 (adds the branch-choice eval on benchmark_branches_heldout) and
+init_from (a run directory whose weights start this run, with a fresh optimizer and schedule), e.g.
 `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`. Everything else is overridden with
 `--config.section.key=value` (lists as JSON).
 """
@@ -24,22 +26,29 @@ from broncho_jax.configs.datasets import dataset_path
 # Training corpora: `phantom` is the paper's (manual demonstrations in the one phantom); `phantoms` is ours,
 # the same budget flown across a family of training phantoms, for agents that must fly the held-out phantom.
 # `phantoms_recovery` adds overshoot states labelled switch (missed switches), for closed-loop flying;
-# `phantoms_relabel` adds the same states labelled toward other goals (data_pipeline/relabel.py).
+# `phantoms_relabel` adds the same states labelled toward other goals (data_pipeline/relabel.py);
+# `phantoms_dense` is the same at 2048 instances per tree (the reference agent's corpus).
 CORPORA = {"phantom": "demos_phantom", "phantoms": "demos_phantoms", "phantoms_recovery": "demos_phantoms_recovery",
-           "phantoms_relabel": "demos_phantoms_relabel", "phantoms_branches": "demos_phantoms_branches"}
+           "phantoms_relabel": "demos_phantoms_relabel", "phantoms_branches": "demos_phantoms_branches",
+           "phantoms_dense": "demos_phantoms_dense"}
 
 
 def parse_arg(arg: str | None) -> dict[str, str]:
   return configs.parse_config_arg(arg, {"data_dir": "data", "scale": "0.5", "fusion": "", "mask": "",
-                                        "corpus": "phantom", "bench_scale": "", "branches": ""})
+                                        "corpus": "phantom", "bench_scale": "", "branches": "",
+                                        "init_from": ""})
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   a = parse_arg(arg)
   variant, data_dir, scale = a["variant"], a["data_dir"], float(a["scale"])
   bench_scale = float(a["bench_scale"] or scale)
-  if a["corpus"] not in CORPORA:
-    raise ValueError(f"unknown corpus {a['corpus']!r}; use one of {sorted(CORPORA)}")
+  # `name` or `name@scale` (that corpus built at its own scale), joined by '+'; weights follow the scales, so
+  # every instance is drawn about as often whichever corpus it is in.
+  corpora = [(part.partition("@")[0], float(part.partition("@")[2] or scale)) for part in a["corpus"].split("+")]
+  for corpus, _ in corpora:
+    if corpus not in CORPORA:
+      raise ValueError(f"unknown corpus {corpus!r}; use one of {sorted(CORPORA)} (or several joined by '+')")
   c = ml_collections.ConfigDict()
   c.task = "reactive"
   c.seed = 0
@@ -51,8 +60,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # Input: the phantom manual demonstrations; ablations change the mixture (see ablation_data_scaling.py).
   c.input = inputs.policy_input_config()
   c.input.history = c.model.context_size
-  name = "phantom_manual" if a["corpus"] == "phantom" else a["corpus"]
-  c.input.mixture = [{"name": name, "path": dataset_path(CORPORA[a["corpus"]], scale, data_dir), "weight": 1.0}]
+  c.input.mixture = [{"name": "phantom_manual" if corpus == "phantom" else corpus,
+                      "path": dataset_path(CORPORA[corpus], s, data_dir), "weight": s} for corpus, s in corpora]
+  # Fine-tuning: the weights (and BatchNorm statistics) of this run directory's latest checkpoint replace the
+  # fresh initialisation; optimizer and schedule start anew (train/loop.py). Empty: from scratch.
+  c.init_from = a["init_from"]
 
   # Optimiser: ViNT's recipe for `paper` (AdamW 5e-4, torch wd 0.01, batch 256, 4-epoch warmup, cosine
   # stepped per epoch, no clipping); the CPU variants keep AdamW/cosine with a per-step schedule.
@@ -87,14 +99,23 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.input.batch_size = 32
     c.opt.lr = 1e-3
     c.opt.weight_decay = 1e-4
-  elif variant == "tiny":
+  elif variant == "cpu":
+    # The reference agent's recipe (README): the conv encoder trains at >10x `small`'s samples/s, so it
+    # sees ~10x the examples in the same wall time.
+    c.input.batch_size = 64
+    c.train.steps = 12000
+    c.opt.lr = 1e-3
+    c.opt.weight_decay = 1e-4
+    c.opt.warmup_steps = 300
+    c.train.eval_every, c.train.ckpt_every = 2000, 1000
+  elif variant in ("tiny", "tiny_cpu"):
     c.input.batch_size = 4
     c.train.steps = 4
     c.train.log_every, c.train.eval_every, c.train.ckpt_every = 2, 4, 2
     c.opt.warmup_steps = 1
     c.input.workers = 0
   else:
-    raise ValueError(f"unknown variant {variant!r}; use paper, small or tiny")
+    raise ValueError(f"unknown variant {variant!r}; use paper, small, cpu, tiny or tiny_cpu")
   return c
 
 

@@ -121,6 +121,19 @@ def bench_train(variant: str = "paper", batch: int = 32, steps: int = 5, warmup:
   return train_rates({"jax": _TrainCase(variant, batch, seed, fusion)}, batch, steps, warmup)["jax"]
 
 
+def benchmark_train_variants(variants: tuple[str, ...] = ("small", "cpu"), batch: int = 64, steps: int = 10,
+                             warmup: int = 3, seed: int = 0) -> dict[str, Any]:
+  """`broncho bench train`: training samples/s of reactive variants through the shared trainer's jitted step
+  (early fusion, random frames), the variants taking turns step by step in this one process, so the ratio
+  is fair on a shared machine. `speedup_<v>_vs_<first>` divides each rate by the first variant's."""
+  rates = train_rates({v: _TrainCase(v, batch, seed, "early") for v in variants}, batch, steps, warmup)
+  out: dict[str, Any] = {f"train_samples_per_s_{v}": round(r, 2) for v, r in rates.items()}
+  for v in variants[1:]:
+    out[f"speedup_{v}_vs_{variants[0]}"] = round(rates[v] / rates[variants[0]], 2)
+  out.update({"batch": batch, "steps": steps, "allocator": allocator.current()})
+  return out
+
+
 def benchmark_policy(variant: str = "paper", stream_steps: int = 100, train_steps: int = 5, batch: int = 32,
                      seed: int = 0, train: bool = True, torch_reference: bool | None = None) -> dict[str, Any]:
   """The reactive agent's benchmark JSON (see the module docstring). `train=False` skips the train step;

@@ -52,6 +52,13 @@ DATASETS: dict[str, DatasetSpec] = {s.name: s for s in (
                 "switching and the turn at a bifurcation must follow the goal image",
                 shard_instances=256, phantom_family=True,
                 gen_overrides=(("miss_switch", 0.3), ("relabel_next_goal", 0.3), ("relabel_other_targets", 4))),
+    DatasetSpec("demos_phantoms_dense", "demonstrations", "phantoms_dense", "phantom",
+                PAPER_INSTANCES["phantom_manual"],
+                "ours, the reference agent's corpus: demos_phantoms_relabel's flights and relabels with 2048 "
+                "instances per tree (a batch of 16 flights yields ~3,000 states; 256-instance shards keep a tenth "
+                "of what they fly), so the simulator's time goes into kept states",
+                shard_instances=2048, phantom_family=True,
+                gen_overrides=(("miss_switch", 0.3), ("relabel_next_goal", 0.3), ("relabel_other_targets", 4))),
     DatasetSpec("demos_phantoms_branches", "demonstrations", "phantoms_branches", "phantom",
                 PAPER_INSTANCES["phantom_manual"],
                 "ours: branch-contrast pairs in the training phantoms (data_pipeline/branch_contrast.py): one frame "

@@ -1,0 +1,122 @@
+"""`broncho dagger-loop`: DAgger as one command -- rounds of fly -> expert labels -> aggregate -> fine-tune.
+
+  broncho dagger-loop --config experiments/reactive.py:cpu,data_dir=data,corpus=... --workdir runs/ref \
+      --rounds 2 --trees 1,2,3,4,5,6 --round-steps 3000 --data-dir data
+
+Round 0 is the config's own training run (`W/round0`, trained here unless it is complete). Round r flies the
+agent of round r-1 on the training phantoms (`workflows/dagger.py`: the expert's action executed with
+probability beta_r = beta * decay^(r-1), the expert's label recorded at every visited state), builds the
+recordings as a user dataset, adds it to the mixture (every earlier round's recordings stay in: DAgger
+aggregates), and fine-tunes from round r-1's weights (`init_from`) with a fresh schedule of `round_steps`.
+
+Closed-loop figures per round go to `W/dagger.json`: the flights of the collection itself (training trees, the
+mixed policy) and, with `--eval-targets`, the round's agent alone on the held-out phantom (seed 1000), greedy,
+as `broncho eval` flies it. The loop resumes: a round whose training run is complete and whose row is in
+`dagger.json` is skipped; a collection is redone only if its `collect.json` is missing.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import sys
+import time
+
+from broncho_jax.train import restore
+
+
+def _complete(run: str, steps: int) -> bool:
+  return restore.is_run_dir(run) and (restore.latest_step(run) or 0) >= steps
+
+
+def _heldout_flights(run: str, targets: list[str], max_steps: int, seed: int) -> dict:
+  from broncho_jax.eval import closed_loop, policies
+  from broncho_jax.sim import airway_gen
+  from data_pipeline import generate
+  w = generate.world("human", airway_gen.HELDOUT_PHANTOM_SEED)
+  wanted = [t for t in (targets or sorted(w.plans)) if t in w.plans]
+  policy, history = policies.greedy_policy(run)
+  results = closed_loop.run_trials(w.tree, wanted, policy, history=history, max_steps=max_steps, seed=seed)
+  s = closed_loop.summarize(results)
+  return {k: s[k] for k in ("trials", "success", "wrong_branch", "mean_generation", "sd_generation",
+                            "mean_actions", "targets", "max_generation")}
+
+
+def _train(config, run: str) -> dict:
+  from broncho_jax.train import loop, tasks
+  if not _complete(run, int(config.train.steps)):
+    loop.train(config, run, tasks.get_task(config.task), progress=False)
+  return {"run": run, "steps": int(config.train.steps)}
+
+
+def iterate(config, workdir: str, *, rounds: int, trees: list[int], round_steps: int, data_dir: str,
+            beta: float = 0.5, beta_decay: float = 0.5, max_steps: int = 300, dagger_weight: float = 1.0,
+            eval_targets: list[str] | None = None, eval_steps: int = 400, seed: int = 0) -> dict:
+  from broncho_jax.workflows import dagger
+  from data_pipeline import build
+  os.makedirs(workdir, exist_ok=True)
+  log_path = os.path.join(workdir, "dagger.json")
+  log = {"rounds": []}
+  if os.path.isfile(log_path):
+    with open(log_path) as f:
+      log = json.load(f)
+  done = {row["round"] for row in log["rounds"]}
+
+  def record(row: dict) -> None:
+    log["rounds"] = [r for r in log["rounds"] if r["round"] != row["round"]] + [row]
+    with open(log_path + ".tmp", "w") as f:
+      json.dump(log, f, indent=2)
+    os.replace(log_path + ".tmp", log_path)   # a killed loop never leaves half a log
+    print(json.dumps(row), file=sys.stderr, flush=True)
+
+  t0 = time.time()
+  prev = os.path.join(workdir, "round0")
+  _train(config, prev)
+  if 0 not in done:
+    row = {"round": 0, "run": prev, "seconds": round(time.time() - t0, 1)}
+    if eval_targets is not None:
+      row["heldout"] = _heldout_flights(prev, eval_targets, eval_steps, seed)
+    record(row)
+  mixture = [dict(m) for m in config.input.mixture]
+  for r in range(1, rounds + 1):
+    t_round = time.time()
+    run, episodes = os.path.join(workdir, f"round{r}"), os.path.join(workdir, "episodes", f"round{r}")
+    collect_file = os.path.join(episodes, "collect.json")
+    if not os.path.isfile(collect_file):
+      shutil.rmtree(episodes, ignore_errors=True)   # a killed collection: its partial episodes are redone
+      stats = dagger.collect(prev, episodes, trees, beta=beta * beta_decay ** (r - 1), max_steps=max_steps,
+                             seed=seed + r)
+      with open(collect_file, "w") as f:
+        json.dump(stats, f)
+    with open(collect_file) as f:
+      stats = json.load(f)
+    built = build.build_user(episodes, data_dir)
+    mixture.append({"name": f"dagger{r}", "path": built["path"], "weight": float(dagger_weight)})
+    cfg = copy.deepcopy(config)
+    cfg.input.mixture = [dict(m) for m in mixture]
+    cfg.init_from = prev
+    cfg.train.steps = int(round_steps)
+    cfg.opt.warmup_steps = min(int(cfg.opt.warmup_steps), max(1, int(round_steps) // 10))
+    _train(cfg, run)
+    if r not in done:
+      row = {"round": r, "run": run, "beta": stats["beta"], "collect": stats,
+             "instances_added": built["instances"], "seconds": round(time.time() - t_round, 1)}
+      if eval_targets is not None:
+        row["heldout"] = _heldout_flights(run, eval_targets, eval_steps, seed)
+      record(row)
+    prev = run
+  log["final"] = prev
+  with open(log_path, "w") as f:
+    json.dump(log, f, indent=2)
+  return log
+
+
+def run_from_args(a) -> dict:
+  from broncho_jax import configs
+  config = configs.apply_overrides(configs.load_config(a.config), a.overrides)
+  trees = [int(s) for s in a.trees.split(",") if s.strip()]
+  targets = None if a.eval_targets == "none" else [t for t in a.eval_targets.split(",") if t.strip()]
+  return iterate(config, a.workdir, rounds=a.rounds, trees=trees, round_steps=a.round_steps,
+                 data_dir=a.data_dir, beta=a.beta, beta_decay=a.beta_decay, max_steps=a.max_steps,
+                 dagger_weight=a.dagger_weight, eval_targets=targets, eval_steps=a.eval_steps, seed=a.seed)
