@@ -6,7 +6,8 @@ means depends on its source:
            from the virtual route alone and is never forced against what the camera shows;
   llm   -- first planned action in the reactive top-5: execute it; otherwise the world-model critic ranks
            the candidates (the LLM plan, and the reactive proposal repeated for the plan's length) and the
-           first action of the best is executed. Without a critic the conflict cannot be arbitrated and the
+           first action of the best is executed (`rank_all=True`: every reactive top-K action, each repeated for
+           the plan's length, is a candidate beside the plan, not only the top-1). Without a critic the conflict cannot be arbitrated and the
            reactive action is executed (recorded in the decision's info).
 The stagnation rule's enforced forward is executed unconditionally (the paper: "enforces a forward action").
 Every Decision carries its source so the log says who moved the robot.
@@ -23,7 +24,9 @@ from broncho_jax.actions import NUM_ACTIONS, Action
 
 logger = logging.getLogger(__name__)
 
-SOURCES = ("reactive", "preop", "preop_rejected", "llm", "critic", "llm_rejected", "hold")
+# "dense_preop", "veto" and "resync" are hierarchy "ours" (agents/navigator.py).
+SOURCES = ("reactive", "preop", "preop_rejected", "llm", "critic", "llm_rejected", "hold", "dense_preop", "veto",
+           "resync")
 # critic(history_frames, candidates (K, steps) int32, target_view) -> (scores (K,), best_index).
 Critic = Callable[[Any, np.ndarray, Any], tuple[Sequence[float], int]]
 
@@ -61,10 +64,12 @@ def topk_from_logits(logits) -> list[int]:
 
 
 class Consensus:
-  def __init__(self, preop_topk: int = 3, llm_topk: int = 5, critic: Critic | None = None, plan_steps: int = 5):
+  def __init__(self, preop_topk: int = 3, llm_topk: int = 5, critic: Critic | None = None, plan_steps: int = 5,
+               rank_all: bool = False):
     if not 1 <= preop_topk <= NUM_ACTIONS or not 1 <= llm_topk <= NUM_ACTIONS:
       raise ValueError(f"top-k must be in 1..{NUM_ACTIONS}, got preop_topk={preop_topk} llm_topk={llm_topk}")
     self.preop_topk, self.llm_topk, self.critic, self.plan_steps = preop_topk, llm_topk, critic, int(plan_steps)
+    self.rank_all = bool(rank_all)
 
   def _check(self, reactive_topk, reactive_action) -> list[int]:
     ranked = [int(a) for a in reactive_topk]
@@ -94,12 +99,15 @@ class Consensus:
     if self.critic is None:
       info["fallback"] = "no critic: conflict executed as the reactive action"
       return Decision(reactive_action, "reactive", info)
-    return self._arbitrate(strategic, reactive_action, history_frames, target_view, info)
+    return self._arbitrate(strategic, reactive_action, history_frames, target_view, info, ranked)
 
-  def _arbitrate(self, strategic, reactive_action, history_frames, target_view, info) -> Decision:
+  def _arbitrate(self, strategic, reactive_action, history_frames, target_view, info, ranked) -> Decision:
     plan = list(strategic.actions)[: self.plan_steps]
     plan += [plan[-1]] * (self.plan_steps - len(plan))  # fixed (K, steps) shape: a jitted critic never retraces
-    candidates = np.asarray([plan, [reactive_action] * self.plan_steps], np.int32)
+    # The plan's first action lies outside the reactive top-K here (else no conflict), so with rank_all every
+    # top-K action differs from it and K = 1 + llm_topk is the same at every arbitration.
+    rivals = [a for a in ranked[: self.llm_topk] if a != plan[0]] if self.rank_all else [reactive_action]
+    candidates = np.asarray([plan] + [[a] * self.plan_steps for a in rivals], np.int32)
     info["candidates"] = candidates.tolist()
     try:
       scores, best = self.critic(history_frames, candidates, target_view)
@@ -112,4 +120,6 @@ class Consensus:
       info["fallback"] = f"critic error: {type(e).__name__}: {e}"
       return Decision(reactive_action, "reactive", info)
     info.update(scores=scores.tolist(), best=best, winner="llm" if best == 0 else "reactive")
+    if best > 0 and int(candidates[best, 0]) != reactive_action:
+      info["winner"] = "reactive_topk"    # another reactive candidate than its top-1
     return Decision(int(candidates[best, 0]), "critic", info)

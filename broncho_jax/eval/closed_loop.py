@@ -49,9 +49,12 @@ def _depth_in_branch(tree: AirwayTree, branch: int, position: np.ndarray) -> flo
 def run_trials(tree: AirwayTree, targets: list[str], policy: Policy, *, history: int = 1,
                max_steps: int = 400, entry_mm: float = 4.0, seed: int = 0, keep_frames: bool = False,
                cfg: env_lib.EnvConfig = env_lib.EnvConfig(), start_offset_mm: float = 0.0,
-               start_tilt_deg: float = 0.0) -> list[TrialResult]:
-  """Flies `policy` toward every target at once; returns one TrialResult per target."""
-  env = env_lib.BatchedEnv(tree, cfg)
+               start_tilt_deg: float = 0.0, env: env_lib.BatchedEnv | None = None) -> list[TrialResult]:
+  """Flies `policy` toward every target at once; returns one TrialResult per target. `env` (a BatchedEnv of
+  this tree and config) is reused when given: its plans and goal views are cached, and planning 17 targets
+  costs more than flying a short experiment, so a sweep over many policies plans once."""
+  if env is None:
+    env = env_lib.BatchedEnv(tree, cfg)
   obs = env.reset(list(targets), seed=seed, start_offset_mm=start_offset_mm, start_tilt_deg=start_tilt_deg)
   b = len(targets)
   routes = [p.route for p in env.plans]

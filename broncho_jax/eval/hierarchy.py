@@ -10,7 +10,17 @@ current pose, rolled forward on the clean geometry, with a share of wrong steps.
 Ablations switch parts off: `preop=False`, `llm=False`, `critic=None`, `consensus=False` (the strategic
 proposal is executed without the top-K check), top-K values. A decision with no action (preop rejected, the
 LLM being waited for or its answer rejected) holds the scope in place for the cycle.
-Per trial, `trial_extras` reports decision sources, trigger counts, compute and LLM waiting time.
+
+`hierarchy="paper"` is the paper's rules as above. `hierarchy="ours"` adds agents/navigator.py in front of
+them: a topological map of each plan's planning flight (one node per planned step: its virtual view and the
+expert's action there), relocalisation of the live frame on it, dense priors from the node the scope is at
+(replacing the sparse per-keyframe priors; `dense_prior=False` keeps the paper's), switch oversight (veto a
+premature switch, re-synchronise the subgoal counter; `oversight=False`), and the critic ranking every
+differing candidate (`critic_all`; skipped without a critic).
+
+Per trial, `trial_extras` reports decision sources, trigger counts, compute and LLM waiting time, and a
+decision log of every cycle (who decided, who proposed what, whether the executed action was in the expert's
+acceptable set), summarised by component in `components` (`summarize_components`).
 """
 from __future__ import annotations
 
@@ -22,20 +32,85 @@ import jax
 import numpy as np
 
 from broncho_jax import actions as A
-from broncho_jax.agents import consensus as consensus_lib, llm as llm_lib, preop as preop_lib, providers
+from broncho_jax.agents import consensus as consensus_lib, llm as llm_lib, navigator as nav_lib, preop as preop_lib
+from broncho_jax.agents import providers
 from broncho_jax.agents.strategic import CycleContext, StrategicAgent
-from broncho_jax.sim import env as env_lib, planner
+from broncho_jax.eval.controllable import ExpertProbe
+from broncho_jax.sim import env as env_lib, planner, render
+from broncho_jax.sim.appearance import virtual_appearance
 from broncho_jax.sim.camera import scaled_camera
 
 # logits_fn(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8) -> (B, 7) logits
 LogitsFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
+HIERARCHIES = ("paper", "ours")
+NODE_BUCKET = 32    # node views render in batches of a multiple of this: one compile for every plan length
+_ROUTES: dict[int, tuple] = {}   # id(plan) -> (plan, route): plans are cached by their env, so are their maps
+
+
 class _AcceptAll(consensus_lib.Consensus):
   """Consensus off: every strategic proposal is executed as proposed (the ablation's comparison point)."""
 
-  def __init__(self, critic=None):
-    super().__init__(preop_topk=7, llm_topk=7, critic=critic)
+  def __init__(self, critic=None, rank_all=False):
+    super().__init__(preop_topk=7, llm_topk=7, critic=critic, rank_all=rank_all)
+
+
+def dense_route(env: env_lib.BatchedEnv, plan: planner.Plan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """(node views (N, H, W, 3) uint8, node actions (N,), subgoal nodes (J,)) of a plan's planning flight: the
+  virtual view and the expert's action at every planned step, and which step each subgoal keyframe is."""
+  if id(plan) in _ROUTES and _ROUTES[id(plan)][0] is plan:
+    return _ROUTES[id(plan)][1]
+  scene, cfg = env.single.scene, env.cfg
+  pos, rot, acts = planner.planning_flight(scene, plan, cfg.scope, cfg.oracle, cfg.plan.max_flight_steps)
+  n, pad = len(pos), -len(pos) % NODE_BUCKET
+  ppos, prot = np.concatenate([pos, np.repeat(pos[-1:], pad, 0)]), np.concatenate([rot, np.repeat(rot[-1:], pad, 0)])
+  keys = jax.random.split(jax.random.key(0), len(ppos))   # the virtual style draws no noise
+  views, _ = render.render_frames(scene, ppos, prot, virtual_appearance(), keys, cfg=cfg.render, style="virtual")
+  views = np.asarray(render.to_uint8(views))[:n]
+  # Subgoals are poses of this same flight (make_plan), so each matches one node exactly.
+  dist = (np.linalg.norm(pos[None] - plan.subgoal_positions[:, None], axis=-1)
+          + np.linalg.norm((rot[None] - plan.subgoal_rotations[:, None]).reshape(plan.num_subgoals, n, 9), axis=-1))
+  route = (views, acts, np.argmin(dist, axis=1))
+  _ROUTES[id(plan)] = (plan, route)
+  return route
+
+
+def summarize_components(log: list[dict]) -> dict[str, dict]:
+  """Per component: proposed (cycles it put an action forward), accepted (cycles its action was executed),
+  rejected (proposed, not executed), acceptable_when_accepted (share of its executed actions inside the
+  expert's acceptable set). A source "X_rejected" is component X's rejection; "hold" moves nothing."""
+  out: dict[str, dict] = {}
+  blank = lambda: {"proposed": 0, "accepted": 0, "rejected": 0, "_ok": 0, "_judged": 0}  # noqa: E731
+  for e in log:
+    for comp in e["proposals"]:
+      out.setdefault(comp, blank())["proposed"] += 1
+    src = e["source"]
+    if e["action"] is not None and not src.endswith("_rejected") and src != "hold":
+      c = out.setdefault(src, blank())
+      c["accepted"] += 1
+      if e["acceptable"] is not None:
+        c["_judged"] += 1
+        c["_ok"] += int(e["acceptable"])
+  for c in out.values():
+    c["proposed"] = max(c["proposed"], c["accepted"])   # a component that decides without proposing first
+    c["rejected"] = c["proposed"] - c["accepted"]
+    ok, judged = c.pop("_ok"), c.pop("_judged")
+    c["acceptable_when_accepted"] = ok / judged if judged else None
+  return out
+
+
+def _paper_proposals(d: consensus_lib.Decision, reactive: int) -> dict[str, int]:
+  """Who proposed what in a cycle the paper's rules decided (read from the decision's source and info)."""
+  props = {"reactive": reactive}
+  if d.source in ("preop", "preop_rejected"):
+    props["preop"] = int(d.info.get("proposal", d.action if d.action is not None else 0))
+  plan = d.info.get("proposal")
+  if isinstance(plan, list) and plan:
+    props["llm"] = int(plan[0])
+  if d.source == "critic":
+    props["critic"] = int(d.action)
+  return props
 
 
 def oracle_plan(env: env_lib.BatchedEnv, row: int, steps: int = 5) -> list[int]:
@@ -49,7 +124,14 @@ class HierarchicalController:
   def __init__(self, logits_fn: LogitsFn, *, preop: bool = True, llm: bool = True, critic=None,
                consensus: bool = True, preop_topk: int = 3, llm_topk: int = 5, llm_error_rate: float = 0.2,
                llm_malformed_rate: float = 0.0, llm_latency_s: float = 42.3, llm_latency_jitter_s: float = 7.8,
-               llm_trigger_offset: int = 1, seed: int = 0):
+               llm_trigger_offset: int = 1, seed: int = 0, hierarchy: str = "paper", dense_prior: bool = True,
+               oversight: bool = True, critic_all: bool = True, navigator: dict | None = None):
+    if hierarchy not in HIERARCHIES:
+      raise ValueError(f"unknown hierarchy {hierarchy!r}; use one of {HIERARCHIES}")
+    self.hierarchy, self.ours = hierarchy, hierarchy == "ours"
+    self.nav_cfg = nav_lib.NavigatorConfig(dense_prior=dense_prior, oversight=oversight, topk=preop_topk,
+                                           **(navigator or {}))
+    self.rank_all = self.ours and critic_all
     self.logits_fn, self.critic = logits_fn, critic
     self.use_preop, self.use_llm, self.use_consensus = preop, llm, consensus
     self.preop_topk, self.llm_topk = preop_topk, llm_topk
@@ -63,11 +145,24 @@ class HierarchicalController:
     self.env = env
     if hasattr(self.logits_fn, "bind"):   # a bundle's stream states start afresh with the trials
       self.logits_fn.bind(env)
+    # The expert's acceptable sets for the decision log; a controllable agent's probe is shared, so the
+    # oracle's memory advances once per cycle.
+    self.probe = getattr(self.logits_fn, "probe", None)
+    if self.probe is None:
+      self.probe = ExpertProbe()
+      self.probe.bind(env)
     b = len(env.plans)
-    self.agents, self.providers = [], []
+    self.agents, self.providers, self.navigators = [], [], []
+    self.cycle_logs: list[list[dict]] = [[] for _ in range(b)]
     for i, plan in enumerate(env.plans):
-      cons = (consensus_lib.Consensus(self.preop_topk, self.llm_topk, critic=self.critic) if self.use_consensus
-              else _AcceptAll(critic=self.critic))
+      cons = (consensus_lib.Consensus(self.preop_topk, self.llm_topk, critic=self.critic, rank_all=self.rank_all)
+              if self.use_consensus else _AcceptAll(critic=self.critic, rank_all=self.rank_all))
+      nav = None
+      if self.ours and (self.nav_cfg.dense_prior or self.nav_cfg.oversight):
+        nav = nav_lib.DenseNavigator(*dense_route(env, plan), cfg=self.nav_cfg)
+      self.navigators.append(nav)
+      # Ours' dense priors replace the sparse per-keyframe ones (the trigger-driven vote over them).
+      sparse_preop = self.use_preop and not (self.ours and self.nav_cfg.dense_prior)
       guide = None
       if self.use_llm:
         prov = providers.SimulatedProvider(lambda i=i: oracle_plan(self.env, i), seed=self.seed * 1000 + i,
@@ -75,7 +170,7 @@ class HierarchicalController:
         self.providers.append(prov)
         guide = llm_lib.LLMGuidance(prov, trigger_generation_offset=self.llm_trigger_offset, backoff_s=0.0)
       self.agents.append(StrategicAgent(
-          preop=preop_lib.PreopGuidance(plan.preop_actions) if self.use_preop else None, llm=guide,
+          preop=preop_lib.PreopGuidance(plan.preop_actions) if sparse_preop else None, llm=guide,
           consensus=cons, monitor=preop_lib.TriggerMonitor()))
     self.terminal_gen = [int(env.single.tree.branches[p.terminal_branch].generation) for p in env.plans]
     self._arrows: dict[tuple[int, int], np.ndarray] = {}
@@ -90,7 +185,8 @@ class HierarchicalController:
             "llm_calls": self.providers[i].calls if self.use_llm else 0,
             "critic_calls": int(sum(1 for e in log if e["source"] == "critic")),
             "compute_s": float(self.compute_s[i]), "llm_wait_s": float(self.llm_wait_s[i]),
-            "decision_log": log}
+            "decision_log": log, "cycle_log": self.cycle_logs[i],
+            "components": summarize_components(self.cycle_logs[i])}
 
   # --- one control cycle for every scope -------------------------------------------------------------
   def _arrow(self, i: int, j: int) -> np.ndarray:
@@ -112,8 +208,20 @@ class HierarchicalController:
                          terminal_generation=self.terminal_gen[i], observation=hist[i, -1],
                          arrow_view=self._arrow(i, j), target_view=goal[i], history_frames=hist[i])
       t1 = time.perf_counter()
-      d = self.agents[i].step(ctx)
+      ranked = consensus_lib.topk_from_logits(logits[i])
+      d, props = None, {}
+      if self.navigators[i] is not None:
+        d, props = self.navigators[i].decide(ranked, hist[i, -1], j)
+      if d is not None:       # ours decided: the paper's trigger monitor still sees what was executed
+        self.agents[i].monitor.record(d.action)
+        props = {"reactive": ranked[0], **props}
+      else:
+        d = self.agents[i].step(ctx)
+        props = {**_paper_proposals(d, ranked[0]), **props}
       self.compute_s[i] += share + (time.perf_counter() - t1)
+      ok = None if d.action is None else bool(self.probe.decision(i)[1][int(d.action)])
+      self.cycle_logs[i].append({"step": int(self.env.t), "source": d.source, "action": d.action,
+                                 "acceptable": ok, "proposals": props, "subgoal": j})
       if self.use_llm and d.info.get("llm_latency_s") is not None:
         self.llm_wait_s[i] += float(d.info["llm_latency_s"])
       if d.action is None:

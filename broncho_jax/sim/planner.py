@@ -248,3 +248,15 @@ def arrow_prompt(virtual_image: np.ndarray, plan: Plan, subgoal: int, camera: Ca
   cv2.arrowedLine(img, tuple(int(round(v)) for v in centre), tuple(int(round(v)) for v in end),
                   (255, 0, 0), thickness, tipLength=0.35)
   return img
+
+
+def planning_flight(scene: Scene, plan: Plan, spec: kinematics.ScopeSpec = kinematics.ScopeSpec(),
+                    ocfg: oracle_lib.OracleConfig = oracle_lib.OracleConfig(), max_steps: int = 1200):
+  """The plan's own planning flight, every step of it: (positions (n, 3), rotations (n, 3, 3), actions (n,)),
+  through the final switch. `make_plan` keeps only its keyframes as subgoals; a strategic agent that wants a
+  prior at every planned step (eval/hierarchy.py, hierarchy "ours") reads the whole flight. Deterministic:
+  the same start pose and geometry give the same flight, so its subgoal poses are among these poses."""
+  positions, rotations, _, _, acts, done = jax.device_get(
+      _fly(scene, plan.path, plan.start_position, plan.start_rotation, steps=max_steps, spec=spec, ocfg=ocfg))
+  n = int(np.argmax(done)) + 1 if done.any() else len(done)
+  return positions[:n], rotations[:n], np.asarray(acts[:n], np.int32)

@@ -1,0 +1,114 @@
+"""Hierarchy "ours": dense preoperative priors looked up where the scope is, and oversight of the subgoal switch.
+
+The paper's preop guidance holds one prior per sparse keyframe and looks it up by the agent's own subgoal
+counter: a late or early switch makes the prior stale or ahead of the scope, and nothing can correct the
+counter. Here the strategic side keeps a topological map of the planned route, as ViNT's navigate.py does:
+one node per step of the planning flight (its virtual view and the expert's action there), and every cycle it
+relocalises the live frame among the nodes within [k - back, k + ahead] of its last node k, nearest by
+normalised correlation (metrics/correlation.py). From that node:
+
+  veto      the reactive agent's top-1 is switch while the scope is still more than `veto_margin` nodes short
+            of the active subgoal's node: the switch is premature; the dense prior (if in the reactive top-K)
+            or the reactive agent's best motion is executed instead;
+  resync    the scope is past the active subgoal's node (by more than `resync_margin` nodes, or at it with a
+            switch inside the reactive top-K) and the agent has not switched: the strategic side switches, so
+            the subgoal counter follows the scope. Never at the final subgoal: a switch there ends the flight,
+            and only the reactive agent's own switch (which `veto` still guards) may end it;
+  dense     the node's prior, when it differs from the reactive top-1 and lies inside the reactive top-K:
+            executed (the paper's consensus rule, applied at every cycle instead of on triggers, since the
+            prior now describes the place the scope is at). Outside the top-K the reactive action stands: a
+            prior is never forced against what the camera shows.
+
+Each part is an option (`NavigatorConfig`) so an ablation can switch it off. `decide` returns (a Decision or
+None when the reactive agent and the paper's rules should decide the cycle, the proposals made this cycle by
+component) so the caller's decision log can count who proposed what. Numpy and rank-0 leaves only.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from broncho_jax.actions import NUM_ACTIONS, Action
+from broncho_jax.agents.consensus import Decision
+from broncho_jax.metrics.correlation import ncc_features
+
+SWITCH = int(Action.SWITCH)
+
+
+@dataclasses.dataclass(frozen=True)
+class NavigatorConfig:
+  dense_prior: bool = True
+  oversight: bool = True          # veto and resync together
+  topk: int = 3                   # the paper's preop top-3
+  back: int = 4                   # nodes searched behind / ahead of the last one: the scope moves about one
+  ahead: int = 6                  # node per cycle, so a narrow window keeps look-alike views far away out
+  veto_margin: int = 4
+  resync_margin: int = 4
+
+
+class TopologicalLocaliser:
+  """The nearest node of a route's node views to a live frame, searched around the last node."""
+
+  def __init__(self, node_views: np.ndarray, back: int = 4, ahead: int = 6):
+    self.features = ncc_features(node_views)
+    self.back, self.ahead = int(back), int(ahead)
+    self.k = 0
+
+  def reset(self, k: int = 0) -> None:
+    self.k = int(k)
+
+  def localise(self, frame: np.ndarray) -> tuple[int, float]:
+    lo, hi = max(0, self.k - self.back), min(len(self.features), self.k + self.ahead + 1)
+    sims = self.features[lo:hi] @ ncc_features(frame)[0]
+    self.k = lo + int(np.argmax(sims))
+    return self.k, float(sims.max())
+
+
+class DenseNavigator:
+  """One scope's dense priors and switch oversight (module docstring)."""
+
+  def __init__(self, node_views: np.ndarray, node_actions, subgoal_nodes, cfg: NavigatorConfig = NavigatorConfig()):
+    self.node_actions = np.asarray(node_actions, np.int64)
+    self.subgoal_nodes = np.asarray(subgoal_nodes, np.int64)
+    if len(node_views) != len(self.node_actions) or not len(self.subgoal_nodes):
+      raise ValueError(f"{len(node_views)} node views for {len(self.node_actions)} node actions, "
+                       f"{len(self.subgoal_nodes)} subgoal nodes")
+    if self.node_actions.min() < 0 or self.node_actions.max() >= NUM_ACTIONS:
+      raise ValueError(f"node actions must be in 0..{NUM_ACTIONS - 1}")
+    if not 1 <= cfg.topk <= NUM_ACTIONS:
+      raise ValueError(f"topk must be in 1..{NUM_ACTIONS}, got {cfg.topk}")
+    self.cfg = cfg
+    self.localiser = TopologicalLocaliser(node_views, cfg.back, cfg.ahead)
+
+  def reset(self) -> None:
+    self.localiser.reset(0)
+
+  def prior(self, k: int) -> int:
+    """The expert's motion at node k of the planning flight; its last node (the final switch) has none, so the
+    one before it is used."""
+    a = int(self.node_actions[k])
+    return a if a != SWITCH or k == 0 else self.prior(k - 1)
+
+  def decide(self, ranked, frame: np.ndarray, subgoal_index: int) -> tuple[Decision | None, dict]:
+    ranked = [int(a) for a in ranked]
+    cfg, top1 = self.cfg, ranked[0]
+    k, sim = self.localiser.localise(frame)
+    j = int(subgoal_index)
+    goal_node, last = int(self.subgoal_nodes[j]), j >= len(self.subgoal_nodes) - 1
+    prior = self.prior(k)
+    info = {"node": k, "similarity": sim, "subgoal_node": goal_node, "prior": prior}
+    top = ranked[: cfg.topk]
+    if cfg.oversight:
+      if top1 == SWITCH and k < goal_node - cfg.veto_margin:
+        alt = prior if prior in top else next(a for a in ranked if a != SWITCH)
+        return Decision(alt, "veto", info), {"veto": alt}
+      if not last and top1 != SWITCH and (k > goal_node + cfg.resync_margin or (k >= goal_node and SWITCH in top)):
+        return Decision(SWITCH, "resync", info), {"resync": SWITCH}
+    if top1 == SWITCH:        # a switch oversight let through (or no oversight): the reactive agent's own
+      return None, {}
+    if cfg.dense_prior and prior != top1:
+      if prior in top:
+        return Decision(prior, "dense_preop", {**info, "rank": ranked.index(prior)}), {"dense_preop": prior}
+      return None, {"dense_preop": prior}
+    return None, {}
