@@ -35,11 +35,13 @@ def method(name: str, kind: str, workdir: str = "", **options) -> dict:
 def baseline_methods(a: dict) -> list[dict]:
   """The paper's comparison: expert, GNM, ViNT (the reactive agent alone) and ours (the full hierarchy)."""
   return [method("expert", "expert"), method("gnm", "gnm", a["gnm"]), method("vint", "reactive", a["reactive"]),
-          method("ours", "ours", a["reactive"])]
+          method("ours", "ours", a["reactive"], hierarchy="ours")]
 
 
 def closed_loop_config(name: str, a: dict, world: dict, methods: list[dict], *, seeds=(0,),
                        max_steps: int = 600, reference: str = "ours"):
+  """`max_steps` (small and paper; tiny flies 120): at least 300 so every component can fire -- the expert
+  needs 119-178 steps to the held-out phantom's targets and reaches the LLM's trigger subgoal after 90-143."""
   c = ml_collections.ConfigDict()
   c.name = name
   c.world = ml_collections.ConfigDict({"species": "human", "tree_seeds": [HELDOUT_PHANTOM_SEED],

@@ -118,13 +118,16 @@ def load_critic(config) -> tuple[Any, dict[str, Any]]:
 
 
 def run_experiment(config, workdir: str) -> dict[str, Any]:
+  if config.get("runner", "") == "hierarchy_curve":   # experiments/hierarchy_curve.py: its own tables
+    from broncho_jax.eval import curve
+    return curve.run_curve(config, workdir, load_critic(config)[0])
   os.makedirs(workdir, exist_ok=True)
   with open(os.path.join(workdir, "config.json"), "w") as f:
     f.write(config.to_json_best_effort(indent=2))
   world, t0 = config.world, time.time()
   critic, critic_info = load_critic(config)
   records: list[metrics.TrialRecord] = []
-  skipped, sources, calls = [], {}, {}
+  skipped, sources, calls, components = [], {}, {}, {}
   if "reason" in critic_info and critic_info["dit_workdir"]:  # named but not there: said beside the methods
     skipped.append(f"critic: {critic_info['reason']}")
   for tree_seed in world.tree_seeds:
@@ -155,6 +158,12 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
           for k, v in ex.get("sources", {}).items():
             sources.setdefault(spec.name, {}).setdefault(k, 0)
             sources[spec.name][k] += int(v)
+          for comp, c in ex.get("components", {}).items():   # the decision log, summed over trials
+            tot = components.setdefault(spec.name, {}).setdefault(comp, {"proposed": 0, "accepted": 0,
+                                                                          "rejected": 0, "acceptable": 0})
+            for k in ("proposed", "accepted", "rejected"):
+              tot[k] += int(c[k])
+            tot["acceptable"] += round((c["acceptable_when_accepted"] or 0.0) * c["accepted"])
           for k in ("llm_calls", "critic_calls"):
             calls.setdefault(spec.name, {}).setdefault(k, 0)
             calls[spec.name][k] += int(ex.get(k, 0))
@@ -167,5 +176,10 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
              "methods": {m: {k: v.get("mean") for k, v in agg.items()} for m, agg in report["aggregate"].items()}}
   summary["decision_sources"], summary["strategic_calls"] = sources, calls
   summary["critic"] = critic_info
+  for comps in components.values():   # proposed, accepted, rejected, acceptable-when-accepted per component
+    for c in comps.values():
+      ok = c.pop("acceptable")
+      c["acceptable_when_accepted"] = ok / c["accepted"] if c["accepted"] else None
+  summary["components"] = components
   stats.write_json(os.path.join(workdir, "summary.json"), summary)
   return summary

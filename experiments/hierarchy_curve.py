@@ -1,0 +1,43 @@
+"""The hierarchy curve (issue #21): does the strategic side rescue a reactive agent that errs at a known rate?
+
+  broncho eval --config experiments/hierarchy_curve.py:small --workdir runs/hierarchy_curve
+  broncho eval --config experiments/hierarchy_curve.py:small --workdir W --config.world.tree_seeds=[1001]
+
+Controllable reactive agents (eval/controllable.py) fly the held-out phantom (human tree seed 1000) with
+random errors at rates 0.1-0.5 and left/right mirrored at bifurcations, each flown by the agent alone, the
+paper's hierarchy and ours (eval/curve.py). `small` is sized to finish within 20 minutes on a 2-core CPU:
+five targets across both lungs and all five lobes, 300 steps (the expert needs 119-178 to the phantom's
+targets). `tiny` is the test's: one target, one rate, a few steps.
+"""
+import ml_collections
+
+from broncho_jax.constants import HELDOUT_PHANTOM_SEED
+
+VARIANTS = {
+    "small": {"targets": ["RB1", "RB4", "RB10", "LB3", "LB9"], "max_steps": 300,
+              "errors": [("random", [0.1, 0.2, 0.3, 0.4, 0.5]), ("mirrored", [0.5, 1.0])]},
+    "tiny": {"targets": ["RB1"], "max_steps": 40, "errors": [("random", [0.3])]},
+}
+
+
+def get_config(arg=None):
+  variant = arg or "small"
+  if variant not in VARIANTS:
+    raise ValueError(f"unknown variant {variant!r}; use {sorted(VARIANTS)}")
+  v = VARIANTS[variant]
+  c = ml_collections.ConfigDict()
+  c.name = f"hierarchy_curve_{variant}"
+  c.runner = "hierarchy_curve"
+  c.world = ml_collections.ConfigDict({"species": "human", "tree_seeds": [HELDOUT_PHANTOM_SEED],
+                                       "targets": list(v["targets"]), "domain": "phantom",
+                                       "respiration_amplitude": 0.0})
+  c.errors = [ml_collections.ConfigDict({"kind": k, "rates": list(r)}) for k, r in v["errors"]]
+  c.methods = ["reactive", "paper", "ours"]
+  c.rank = 2              # the expert's label sits 2nd on an erroneous cycle: inside preop's top-3
+  c.seeds = [0]
+  c.max_steps = int(v["max_steps"])
+  # Per-method HierarchicalController options (e.g. {"ours": {"oversight": False}} for an ablation).
+  c.options = ml_collections.ConfigDict({"paper": {}, "ours": {}})
+  # No world model is trained by default: the critic is off unless a DiT run is named here.
+  c.critic = ml_collections.ConfigDict({"vae_workdir": "", "dit_workdir": "", "options": {}})
+  return c
