@@ -1,0 +1,111 @@
+"""Hierarchy "ours": relocalisation on a route's node views, and the veto / resync / dense-prior rules."""
+import numpy as np
+import pytest
+
+from broncho_jax.actions import Action
+from broncho_jax.agents.consensus import Consensus, StrategicProposal
+from broncho_jax.agents.navigator import DenseNavigator, NavigatorConfig, TopologicalLocaliser
+from broncho_jax.metrics.correlation import ncc
+
+F, B, L, R, U, D, S = (int(a) for a in Action)
+
+
+def views(n=30, seed=0):
+  """Distinct smooth-ish frames: blobs at random places (a lumen opening each)."""
+  rng = np.random.default_rng(seed)
+  yy, xx = np.mgrid[:64, :85]
+  out = []
+  for _ in range(n):
+    cy, cx = rng.uniform(10, 54), rng.uniform(10, 75)
+    img = 200 * np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 60.0) + 30
+    out.append(np.repeat(img[..., None], 3, -1))
+  return np.clip(np.asarray(out), 0, 255).astype(np.uint8)
+
+
+def test_ncc_is_brightness_and_contrast_invariant():
+  v = views(3)
+  brighter = np.clip(v[0].astype(np.float32) * 0.6 + 40, 0, 255).astype(np.uint8)
+  m = ncc(brighter, v)
+  assert m[0, 0] > 0.99 and m[0, 1] < 0.9 and m[0, 2] < 0.9
+
+
+def test_localiser_follows_the_scope_inside_its_window():
+  v = views(30)
+  loc = TopologicalLocaliser(v, back=4, ahead=6)
+  rng = np.random.default_rng(1)
+  for k in [0, 1, 3, 6, 9, 8, 12]:   # the scope moves a few nodes per cycle, sometimes back
+    noisy = np.clip(v[k] + rng.normal(0, 8, v[k].shape), 0, 255).astype(np.uint8)
+    assert loc.localise(noisy)[0] == k
+  # Node 25 looks exactly like the live frame, but it lies outside [12 - 4, 12 + 6]: not chosen.
+  assert loc.localise(v[25])[0] != 25 and 8 <= loc.k <= 18
+
+
+def nav(cfg=NavigatorConfig(), actions=None):
+  v = views(30)
+  acts = actions if actions is not None else [F] * 10 + [R] * 5 + [F] * 14 + [S]
+  return DenseNavigator(v, acts, subgoal_nodes=[10, 20, 29], cfg=cfg), v
+
+
+def walk(n, v, to):
+  for k in range(0, to + 1, 3):
+    n.localiser.localise(v[k])
+
+
+def test_premature_switch_is_vetoed_far_from_the_subgoal_and_not_near_it():
+  n, v = nav()
+  d, props = n.decide([S, F, U, D, L, R, B], v[2], 0)   # node 2, subgoal 0 at node 10: premature
+  assert d.source == "veto" and d.action == F and props == {"veto": F}
+  n, v = nav()
+  walk(n, v, 9)
+  d, props = n.decide([S, F, U, D, L, R, B], v[8], 0)   # 2 nodes short: inside the margin, the switch stands
+  assert d is None and props == {}
+
+
+def test_resync_switches_when_the_scope_is_past_its_subgoal_but_never_at_the_last():
+  n, v = nav()
+  walk(n, v, 15)
+  d, _ = n.decide([F, U, D, L, R, B, S], v[15], 0)      # past node 10 by 5 > 4 nodes
+  assert d.source == "resync" and d.action == S
+  d, _ = n.decide([F, S, D, L, R, B, U], v[15], 1)      # subgoal 1 at node 20: not yet; the prior (F) agrees
+  assert d is None
+  n, v = nav()
+  walk(n, v, 29)
+  d, _ = n.decide([F, U, D, L, R, B, S], v[29], 2)      # the final subgoal: only the agent may end the flight
+  assert d is None or d.source != "resync"
+
+
+def test_dense_prior_is_executed_inside_the_top_k_only():
+  n, v = nav()
+  walk(n, v, 12)
+  d, props = n.decide([F, R, U, D, L, B, S], v[12], 1)  # node 12's prior is Right, ranked 2nd
+  assert d.source == "dense_preop" and d.action == R and props == {"dense_preop": R}
+  d, props = n.decide([F, U, D, R, L, B, S], v[12], 1)  # ranked 4th: the reactive action stands
+  assert d is None and props == {"dense_preop": R}
+  off = DenseNavigator(v, [F] * 10 + [R] * 5 + [F] * 14 + [S], [10, 20, 29],
+                       NavigatorConfig(dense_prior=False, oversight=False))
+  walk(off, v, 12)
+  assert off.decide([F, R, U, D, L, B, S], v[12], 1) == (None, {})
+  assert off.decide([S, F, U, D, L, R, B], v[12], 2) == (None, {})   # no oversight: no veto either
+
+
+def test_the_final_nodes_switch_is_no_prior():
+  n, _ = nav()
+  assert n.prior(29) == F and n.prior(12) == R
+  with pytest.raises(ValueError, match="node views"):
+    DenseNavigator(views(5), [F] * 4, [3])
+
+
+def test_critic_ranks_every_differing_candidate_when_asked():
+  seen = []
+
+  def critic(hist, candidates, target):
+    seen.append(np.asarray(candidates))
+    return np.arange(len(candidates), 0, -1, dtype=float), len(candidates) - 1   # the last one wins
+
+  ranked = [F, R, U, D, L, B, S]
+  plan = StrategicProposal("llm", (B, B, F, F, F))      # B is 6th: outside the top-5, a conflict
+  d = Consensus(critic=critic).decide(ranked, F, plan)
+  assert seen[-1][:, 0].tolist() == [B, F] and d.action == F
+  d = Consensus(critic=critic, rank_all=True).decide(ranked, F, plan)
+  assert seen[-1][:, 0].tolist() == [B, F, R, U, D, L] and seen[-1].shape == (6, 5)
+  assert d.action == L and d.source == "critic" and d.info["winner"] == "reactive_topk"
