@@ -7,7 +7,7 @@ Controllable reactive agents (eval/controllable.py) fly the held-out phantom (hu
 random errors at rates 0.1-0.5 and left/right mirrored at bifurcations, each flown by the agent alone, the
 paper's hierarchy and ours (eval/curve.py). `small` is sized to finish within 20 minutes on a 2-core CPU:
 five targets across both lungs and all five lobes, 300 steps (the expert needs 119-178 to the phantom's
-targets). `tiny` is the test's: one target, one rate, a few steps.
+targets). `quick` is a third of it. `tiny` is the test's: one target, one rate, a few steps.
 """
 import ml_collections
 
@@ -16,6 +16,9 @@ from broncho_jax.constants import HELDOUT_PHANTOM_SEED
 VARIANTS = {
     "small": {"targets": ["RB1", "RB4", "RB10", "LB3", "LB9"], "max_steps": 300,
               "errors": [("random", [0.1, 0.2, 0.3, 0.4, 0.5]), ("mirrored", [0.5, 1.0])]},
+    # A third of small's work (three targets, four rows) for a CPU shared with a training job.
+    "quick": {"targets": ["RB1", "RB10", "LB9"], "max_steps": 300,
+              "errors": [("random", [0.1, 0.3, 0.5]), ("mirrored", [1.0])]},
     "tiny": {"targets": ["RB1"], "max_steps": 40, "errors": [("random", [0.3])]},
 }
 

@@ -24,7 +24,7 @@ SPECS += [f"closed_loop_{name}.py:{v}" for name in ("phantom", "lens", "exvivo",
           for v in ("small", "paper", "tiny")]
 SPECS += [f"ablation_data_scaling.py:{arm},synthetic=/syn,untranslated=/raw"
           for arm in ("manual", "synthetic", "exvivo", "untranslated")]
-SPECS += [f"hierarchy_curve.py:{v}" for v in ("small", "tiny")]
+SPECS += [f"hierarchy_curve.py:{v}" for v in ("small", "quick", "tiny")]
 
 
 def test_spec_list_covers_every_experiment_file():

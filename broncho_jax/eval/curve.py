@@ -59,6 +59,14 @@ def _finish(total: dict) -> dict:
   return out
 
 
+def _write_rows(workdir: str, cells: dict) -> list[dict]:
+  rows = [{"error_kind": k, "error_rate": rate, "method": m, "success": float(np.mean(c["success"])),
+           "max_generation": float(np.mean(c["gen"])), "n": len(c["success"])}
+          for (k, rate, m), c in cells.items()]
+  stats.write_json(os.path.join(workdir, "curve.json"), {"rows": rows})
+  return rows
+
+
 def run_curve(config, workdir: str, critic=None) -> dict:
   from broncho_jax.eval import experiment   # local: experiment dispatches to this module
   os.makedirs(workdir, exist_ok=True)
@@ -85,12 +93,10 @@ def run_curve(config, workdir: str, critic=None) -> dict:
               cell["success"].append(float(r.success))
               cell["gen"].append(float(r.max_generation))
               _add(cell["comps"], r.extras.get("components", {}))
-            logging.info("curve %s %.2f %s on %s seed %s: %d/%d in %.0f s", err.kind, rate, method, tree.tree_id,
+            _write_rows(workdir, cells)   # after every flight: a run cut short keeps the rows it finished
+            logging.warning("curve %s %.2f %s on %s seed %s: %d/%d in %.0f s", err.kind, rate, method, tree.tree_id,
                          seed, sum(r.success for r in results), len(results), time.time() - t1)
-  rows = [{"error_kind": k, "error_rate": rate, "method": m, "success": float(np.mean(c["success"])),
-           "max_generation": float(np.mean(c["gen"])), "n": len(c["success"])}
-          for (k, rate, m), c in cells.items()]
-  stats.write_json(os.path.join(workdir, "curve.json"), {"rows": rows})
+  rows = _write_rows(workdir, cells)
   figure = plot_curve(rows, os.path.join(workdir, "curve.png"))
   summary = {"experiment": config.name, "workdir": workdir, "seconds": round(time.time() - t0, 1), "rows": rows,
              "figures": {"curve": figure},
