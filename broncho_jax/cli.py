@@ -248,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
   demo.add_argument("--out", default="runs/demo", help="output directory (re-running reuses it)")
   demo.add_argument("--targets", default="RB1,RB4,LB10", help="segments the runtime flies to (comma-separated)")
   demo.add_argument("--scale", type=float, default=0.2, help="demonstration corpus scale (fraction of the paper's)")
-  demo.add_argument("--steps", type=int, default=400, help="training steps of the small reactive agent")
+  demo.add_argument("--steps", type=int, default=400, help="training steps of the reactive agent (cpu variant)")
   demo.add_argument("--sim-only", action="store_true", help="only the simulated world: expert flights, renders, "
                     "contamination SSIM")
   demo.set_defaults(fn=_cmd_demo)
