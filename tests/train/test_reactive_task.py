@@ -31,8 +31,12 @@ def test_tiny_reactive_run_trains_and_evaluates(data_dir, tmp_path):
   and the held-out accuracy can be 0): the loss falls and the held-out benchmark beats a random action."""
   cfg = _config(data_dir, **{"train.steps": 40, "input.batch_size": 8, "opt.lr": 2e-3, "train.log_every": 5,
                              "train.eval_every": 40, "train.ckpt_every": 40})
-  res = loop.train(cfg, str(tmp_path), tasks.get_task("reactive"), progress=False)
-  rows = metrics.read_metrics(str(tmp_path))
+  # A benchmark that is not built (yet): that eval is skipped with a warning, training and the others go on.
+  cfg.evals.unbuilt = {"mixture": [{"name": "benchmark", "path": str(tmp_path / "no_such_dataset"),
+                                    "weight": 1.0}], "split": "all", "batch_size": 8}
+  res = loop.train(cfg, str(tmp_path / "run"), tasks.get_task("reactive"), progress=False)
+  rows = metrics.read_metrics(str(tmp_path / "run"))
+  assert not any(k.startswith("eval/unbuilt/") for r in rows for k in r)
   losses = [r["train/loss"] for r in rows if "train/loss" in r]
   assert len(losses) == 8 and losses[0] > 1.8          # ~log(7) untrained (GOLDEN_LOSS below)
   assert losses[-1] < 0.8 * losses[0]                   # measured 1.97 -> 1.20

@@ -84,7 +84,9 @@ class ReactiveTask:
       preds, accs, valids, kept = [], [], [], []
       try:
         batches = pipeline.make_pipeline(cfg, train=False, split=split)
-      except ValueError as e:  # e.g. a small corpus whose trajectories all fell on the train side
+      except (ValueError, FileNotFoundError) as e:
+        # e.g. a small corpus whose trajectories all fell on the train side, or a benchmark not built yet: an
+        # eval must not end an hour of training; the warning (and the missing eval/<name>/ keys) say it.
         logging.warning("skipping eval %s: %s", name, e)
         continue
       for i, batch in enumerate(batches):
