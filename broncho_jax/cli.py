@@ -182,7 +182,8 @@ def _dagger_loop_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--beta", type=float, default=0.5, help="round 1's chance per step of the expert's action")
   p.add_argument("--beta-decay", type=float, default=0.5, help="beta multiplies by this each round")
   p.add_argument("--max-steps", type=int, default=300, help="steps per collection flight")
-  p.add_argument("--dagger-weight", type=float, default=1.0, help="mixture weight of each round's recordings")
+  p.add_argument("--dagger-weight", type=float, default=0.0, help="mixture weight of each round's recordings "
+                 "(0: the config mixture's total weight)")
   p.add_argument("--eval-targets", default="", help="held-out phantom targets flown after each round "
                  "(comma-separated; empty: all 17; 'none': no held-out flights)")
   p.add_argument("--eval-steps", type=int, default=400)

@@ -7,7 +7,8 @@ Round 0 is the config's own training run (`W/round0`, trained here unless it is 
 agent of round r-1 on the training phantoms (`workflows/dagger.py`: the expert's action executed with
 probability beta_r = beta * decay^(r-1), the expert's label recorded at every visited state), builds the
 recordings as a user dataset, adds it to the mixture (every earlier round's recordings stay in: DAgger
-aggregates), and fine-tunes from round r-1's weights (`init_from`) with a fresh schedule of `round_steps`.
+aggregates; each round's weight defaults to the expert corpus's total weight, so a round's ~20k recorded
+states are not drowned by the corpus's own), and fine-tunes from round r-1's weights (`init_from`) with a fresh schedule of `round_steps`.
 
 Closed-loop figures per round go to `W/dagger.json`: the flights of the collection itself (training trees, the
 mixed policy) and, with `--eval-targets`, the round's agent alone on the held-out phantom (seed 1000), greedy,
@@ -51,7 +52,7 @@ def _train(config, run: str) -> dict:
 
 
 def iterate(config, workdir: str, *, rounds: int, trees: list[int], round_steps: int, data_dir: str,
-            beta: float = 0.5, beta_decay: float = 0.5, max_steps: int = 300, dagger_weight: float = 1.0,
+            beta: float = 0.5, beta_decay: float = 0.5, max_steps: int = 300, dagger_weight: float = 0.0,
             eval_targets: list[str] | None = None, eval_steps: int = 400, seed: int = 0) -> dict:
   from broncho_jax.workflows import dagger
   from data_pipeline import build
@@ -79,6 +80,8 @@ def iterate(config, workdir: str, *, rounds: int, trees: list[int], round_steps:
       row["heldout"] = _heldout_flights(prev, eval_targets, eval_steps, seed)
     record(row)
   mixture = [dict(m) for m in config.input.mixture]
+  if dagger_weight <= 0:   # auto: each round's recordings weigh as much as the whole expert corpus
+    dagger_weight = sum(float(m.get("weight", 1.0)) for m in mixture)
   for r in range(1, rounds + 1):
     t_round = time.time()
     run, episodes = os.path.join(workdir, f"round{r}"), os.path.join(workdir, "episodes", f"round{r}")
