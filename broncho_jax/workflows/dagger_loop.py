@@ -81,7 +81,7 @@ def iterate(config, workdir: str, *, rounds: int, trees: list[int], round_steps:
     record(row)
   mixture = [dict(m) for m in config.input.mixture]
   if dagger_weight <= 0:   # auto: each round's recordings weigh as much as the whole expert corpus
-    dagger_weight = sum(float(m.get("weight", 1.0)) for m in mixture)
+    dagger_weight = sum(float(m.get("weight", 1.0)) for m in mixture) or 1.0
   for r in range(1, rounds + 1):
     t_round = time.time()
     run, episodes = os.path.join(workdir, f"round{r}"), os.path.join(workdir, "episodes", f"round{r}")
