@@ -77,15 +77,20 @@ def _unit(frames_u8: jax.Array, what: str, shape: tuple[int, ...]) -> jax.Array:
   return frames_u8.astype(jnp.float32) / 255.0
 
 
-@functools.partial(jax.jit, static_argnames=("ddim_steps", "clip_x0"))
+@functools.partial(jax.jit, static_argnames=("ddim_steps", "clip_x0", "sampler"))
 def rank_candidates(params: CriticParams, history_frames: jax.Array, candidates: jax.Array, target_view: jax.Array,
-                    key: jax.Array, *, ddim_steps: int = 4, clip_x0: float | None = None
+                    key: jax.Array, *, ddim_steps: int = 4, clip_x0: float | None = None, sampler: str = "ddim"
                     ) -> tuple[jax.Array, jax.Array]:
   """(LPIPS scores (K,) float32, best index () int32) of K candidate action sequences (K, S) int32.
 
   history_frames (n, H, W, 3) uint8, oldest first (the last `context_frames` are used); target_view (H, W, 3)
   uint8; S <= params.max_steps. Lower score = predicted final frame closer to the target.
+  `sampler` "ddim" (deterministic, `ddim_steps` steps: the deployed default) or "ddpm" (the paper's ancestral
+  chain over all T steps, with the same key: the reference the DDIM shortcut is measured against,
+  eval/critic_quality.py); `ddim_steps` and `clip_x0` only apply to DDIM.
   """
+  if sampler not in ("ddim", "ddpm"):
+    raise ValueError(f"unknown sampler {sampler!r}; use 'ddim' or 'ddpm'")
   if history_frames.ndim != 4:
     raise ValueError(f"history_frames must be (n, H, W, 3), got shape {history_frames.shape}")
   if candidates.ndim != 2 or not 1 <= candidates.shape[1] <= params.max_steps:
@@ -96,9 +101,10 @@ def rank_candidates(params: CriticParams, history_frames: jax.Array, candidates:
   vae = nnx.merge(params.vae_graphdef, params.vae)
   z_context = vae.encode(context)                                          # (h+1, h', w', c)
   model_fn = dit_lib.make_model_fn(params.dit_graphdef, params.dit)
+  kwargs = {"steps": ddim_steps, "clip_x0": clip_x0} if sampler == "ddim" else {}
   windows = diffusion.sample_candidates(model_fn, z_context, candidates.astype(jnp.int32), key,
-                                        diffusion.Schedule(**params.schedule), sampler="ddim",
-                                        steps=ddim_steps, clip_x0=clip_x0)  # (K, h+1+S, h', w', c)
+                                        diffusion.Schedule(**params.schedule), sampler=sampler,
+                                        **kwargs)  # (K, h+1+S, h', w', c)
   final_KxHxWx3 = vae.decode(windows[:, -1])
   scores = lpips_lib.lpips_distance(params.lpips, final_KxHxWx3, jnp.broadcast_to(target, final_KxHxWx3.shape))
   return scores, jnp.argmin(scores).astype(jnp.int32)
@@ -109,10 +115,13 @@ class Critic:
   """The consensus' critic: `critic(history_frames, candidates, target_view) -> (scores (K,), best)`."""
 
   def __init__(self, params: CriticParams, *, ddim_steps: int = 4, seed: int = 0, clip_x0: float | None = None,
-               source: dict | None = None):
+               source: dict | None = None, sampler: str = "ddim"):
     if ddim_steps < 1:
       raise ValueError(f"ddim_steps must be >= 1, got {ddim_steps}")
+    if sampler not in ("ddim", "ddpm"):
+      raise ValueError(f"unknown sampler {sampler!r}; use 'ddim' or 'ddpm'")
     self.params, self.ddim_steps, self.seed, self.clip_x0 = params, int(ddim_steps), int(seed), clip_x0
+    self.sampler = sampler
     self.key = critic_key(seed)
     self.source = dict(source or {})
 
@@ -146,5 +155,5 @@ class Critic:
   def __call__(self, history_frames, candidates, target_view) -> tuple[np.ndarray, int]:
     hist, cands, target = self.check(history_frames, candidates, target_view)
     scores, best = rank_candidates(self.params, hist, cands, target, self.key, ddim_steps=self.ddim_steps,
-                                   clip_x0=self.clip_x0)
+                                   clip_x0=self.clip_x0, sampler=self.sampler)
     return np.asarray(scores), int(best)
