@@ -108,6 +108,10 @@ def _cmd_eval(args) -> int:
   from broncho_jax import configs
   from broncho_jax.eval import experiment
   config = configs.apply_overrides(configs.load_config(args.config), args.overrides)
+  if config.get("kind", "") == "critic_quality":   # experiments/critic_quality.py: not a closed-loop experiment
+    from broncho_jax.eval import critic_quality
+    _emit(json.dumps(critic_quality.run(config, args.workdir)))
+    return 0
   _emit(json.dumps(experiment.run_experiment(config, args.workdir)))
   return 0
 
@@ -304,8 +308,9 @@ def build_parser() -> argparse.ArgumentParser:
   rn.add_argument("--teleop", action="store_true", help="keyboard teleoperation, recorded as a demonstration")
   rn.set_defaults(fn=_cmd_run)
 
-  ev = sub.add_parser("eval", help="a closed-loop experiment of the paper: tables, t-tests and plots in --workdir")
-  ev.add_argument("--config", required=True, help="experiments/closed_loop_*.py[:arg]")
+  ev = sub.add_parser("eval", help="a closed-loop experiment of the paper: tables, t-tests and plots in --workdir "
+                      "(or experiments/critic_quality.py: the world-model critic's quality)")
+  ev.add_argument("--config", required=True, help="experiments/closed_loop_*.py[:arg] or critic_quality.py[:arg]")
   ev.add_argument("--workdir", required=True)
   ev.add_argument("--no-progress", action="store_true", help="accepted for sweep launchers; trials log at INFO")
   ev.set_defaults(fn=_cmd_eval)

@@ -22,6 +22,7 @@ SPECS = [f"{name}.py:{v}" for name in ("reactive", "gnm", "vae", "world_model", 
 SPECS += [f"reactive.py:small,corpus={c}" for c in ("phantom", "phantoms", "phantoms_recovery", "phantoms_relabel")]
 SPECS += [f"closed_loop_{name}.py:{v}" for name in ("phantom", "lens", "exvivo", "invivo", "ablations")
           for v in ("small", "paper", "tiny")]
+SPECS += [f"critic_quality.py:{v}" for v in ("small", "tiny")] + ["critic_quality.py:small,vae=/v,dit=/d,bundle=/b"]
 SPECS += [f"ablation_data_scaling.py:{arm},synthetic=/syn,untranslated=/raw"
           for arm in ("manual", "synthetic", "exvivo", "untranslated")]
 

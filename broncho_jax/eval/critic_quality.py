@@ -1,0 +1,170 @@
+"""`broncho eval --config experiments/critic_quality.py:VARIANT,... --workdir W`: how good the world-model
+critic is, in one command -> W/critic_quality.json and W/critic_quality_grid.png.
+
+  rollout        -- per-horizon and per-action PSNR / SSIM / LPIPS of the model's rollouts in the held-out
+                    phantom beside copy_last and shift_last (eval/rollout_quality.py);
+  decisions      -- accuracy on the decision set (eval/decision_set.py: forward vs another motion, one
+                    acceptable; always-forward and a coin score 0.5 by construction) of the critic as
+                    deployed (DDIM, `decisions.ddim_steps`), always-forward, random, and, with a reactive
+                    run or bundle, the reactive agent's preference between the two candidates;
+  ddim_agreement -- over the first `agreement.n` decisions, the fraction where DDIM with k steps picks what
+                    the paper's DDPM chain (all T steps, same key) picks, per k; `default` is the smallest k
+                    reaching `agreement.threshold` (else the best k, with meets_threshold false).
+Candidates hold their action for the rollout horizon (the critic's plan length), as in eval/critic_eval.py.
+Without trained runs the critic is a fresh init of the variant (`weights: random init`): the pipeline runs,
+the figures mean nothing, and the JSON says so.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from broncho_jax.agents.critic import Critic, CriticParams
+from broncho_jax.eval import decision_set as ds_lib, rollout_quality as rq
+from broncho_jax.models import diffusion, dit as dit_lib
+
+RESULT_FILE, GRID_FILE = "critic_quality.json", "critic_quality_grid.png"
+
+
+@functools.partial(jax.jit, static_argnames=("sampler", "ddim_steps"))
+def predict_frames(params: CriticParams, first_BxHxWx3: jax.Array, actions_BxK: jax.Array, key: jax.Array, *,
+                   sampler: str = "ddim", ddim_steps: int = 4) -> jax.Array:
+  """(B, K, H, W, 3) float frames the world model predicts from one uint8 frame per window and K actions.
+
+  A single frame is all a window gives: the context is padded with it, as the runtime pads a short history."""
+  vae = nnx.merge(params.vae_graphdef, params.vae)
+  z = vae.encode(first_BxHxWx3.astype(jnp.float32) / 255.0)
+  ctx = jnp.repeat(z[:, None], params.context_frames, axis=1)
+  kwargs = {"steps": ddim_steps} if sampler == "ddim" else {}
+  window = diffusion.sample(dit_lib.make_model_fn(params.dit_graphdef, params.dit), ctx, actions_BxK, key,
+                            diffusion.Schedule(**params.schedule), n_future=actions_BxK.shape[1], sampler=sampler,
+                            **kwargs)
+  fut = window[:, params.context_frames:]
+  b, k = fut.shape[:2]
+  return vae.decode(fut.reshape((b * k,) + fut.shape[2:])).reshape((b, k) + first_BxHxWx3.shape[1:])
+
+
+def model_predictions(critic: Critic, frames_u8: np.ndarray, actions: np.ndarray, horizon: int, *,
+                      sampler: str, ddim_steps: int, batch_size: int) -> np.ndarray:
+  """Predictions of every window in fixed-size batches (one compile), the critic's noise key for all."""
+  out = []
+  for s in range(0, len(frames_u8), batch_size):
+    f, a = frames_u8[s:s + batch_size, 0], actions[s:s + batch_size]
+    pad = batch_size - len(f)
+    if pad:
+      f, a = np.concatenate([f, np.repeat(f[-1:], pad, 0)]), np.concatenate([a, np.repeat(a[-1:], pad, 0)])
+    acts = jnp.asarray(np.repeat(a[:, None], horizon, axis=1), jnp.int32)
+    out.append(np.asarray(predict_frames(critic.params, jnp.asarray(f), acts, critic.key, sampler=sampler,
+                                         ddim_steps=ddim_steps))[:batch_size - pad])
+  return np.concatenate(out)
+
+
+def rollout_section(critic: Critic, flown, cfg, workdir: str) -> dict:
+  horizon = min(int(cfg.horizon), critic.steps)
+  frames, actions = rq.action_windows(flown, int(cfg.n_states), horizon, seed=int(cfg.seed))
+  truth = frames[:, 1:].astype(np.float32) / 255.0
+  preds = rq.baseline_predictions(frames, actions, horizon)
+  preds["model"] = model_predictions(critic, frames, actions, horizon, sampler=str(cfg.sampler),
+                                     ddim_steps=int(cfg.ddim_steps), batch_size=int(cfg.batch_size))
+  out = {name: rq.summarize(rq.frame_scores(critic.params.lpips, p, truth), actions) for name, p in preds.items()}
+  rq.picture_grid(frames, preds, actions, os.path.join(workdir, GRID_FILE))
+  out.update({"n_windows": int(len(actions)), "horizon": horizon, "sampler": str(cfg.sampler),
+              "ddim_steps": int(cfg.ddim_steps), "grid": GRID_FILE,
+              "rows_of_grid": "per action: true frames 0..K / model (frame 0, then k=1..K) / shift_last"})
+  return out
+
+
+def critic_picks(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, limit: int | None = None) -> np.ndarray:
+  """Column (0/1) of the critic's pick per decision; candidates hold their action for `horizon` steps."""
+  picks = []
+  for i in range(len(ds) if limit is None else min(limit, len(ds))):
+    cands = np.repeat(ds.candidates[i][:, None], horizon, axis=1)
+    _, best = critic(ds.history[i], cands, ds.goal[i])
+    picks.append(int(best))
+  return np.asarray(picks, np.int32)
+
+
+def reactive_picks(source: str, ds: ds_lib.DecisionSet, batch: int = 16) -> np.ndarray:
+  """The reactive agent's preference between each decision's two candidates: the higher of their logits."""
+  from broncho_jax.eval import policies
+  logits_fn, p = policies.policy_logits(source)
+  hist = ds.history[:, -(p + 1):]
+  if hist.shape[1] < p + 1:   # pad with the oldest frame, as the runtime does at episode start
+    hist = np.concatenate([np.repeat(hist[:, :1], p + 1 - hist.shape[1], 1), hist], axis=1)
+  logits = np.concatenate([np.asarray(logits_fn(hist[s:s + batch], ds.goal[s:s + batch]))
+                           for s in range(0, len(ds), batch)])
+  return np.argmax(np.take_along_axis(logits, ds.candidates, axis=1), axis=1).astype(np.int32)
+
+
+def agreement_section(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, cfg) -> dict:
+  n = min(int(cfg.n), len(ds))
+  t0 = time.perf_counter()
+  ddpm = critic_picks(Critic(critic.params, seed=critic.seed, sampler="ddpm"), ds, horizon, n)
+  out: dict[str, Any] = {"n": n, "ddpm_seconds_per_decision": (time.perf_counter() - t0) / max(n, 1),
+                         "ddpm_accuracy": float(np.mean(ddpm == ds.good[:n]))}
+  for k in cfg.ddim_steps:
+    picks = critic_picks(Critic(critic.params, seed=critic.seed, ddim_steps=int(k)), ds, horizon, n)
+    out[str(int(k))] = float(np.mean(picks == ddpm))
+  ks = [int(k) for k in cfg.ddim_steps]
+  passing = [k for k in ks if out[str(k)] >= float(cfg.threshold)]
+  out["default"] = min(passing) if passing else max(ks, key=lambda k: (out[str(k)], -k))
+  out["meets_threshold"], out["threshold"] = bool(passing), float(cfg.threshold)
+  return out
+
+
+def load_critic(config) -> Critic:
+  from broncho_jax.export import critic as critic_export
+  c = config.critic
+  if c.dit_workdir:
+    return critic_export.load_critic(c.vae_workdir or None, c.dit_workdir, ddim_steps=int(config.decisions.ddim_steps))
+  return critic_export.random_critic(str(config.variant), ddim_steps=int(config.decisions.ddim_steps))
+
+
+def fly(config) -> ds_lib.HeldoutFlights:
+  w = config.world
+  return ds_lib.fly_heldout(seed=int(w.seed), tree_seed=int(w.tree_seed), targets=tuple(w.targets) or None,
+                            epsilon=float(w.epsilon), max_steps=int(w.max_steps))
+
+
+def run(config, workdir: str, flown: ds_lib.HeldoutFlights | None = None) -> dict:
+  """Every section of critic_quality.json (module docstring); returns the written dict. `flown`: flights of
+  `fly(config)` made earlier (tests share them)."""
+  os.makedirs(workdir, exist_ok=True)
+  t0 = time.time()
+  critic = load_critic(config)
+  flown = flown or fly(config)
+  result: dict[str, Any] = {"weights": critic.source.get("weights", "trained"), "variant": str(config.variant),
+                            "world": flown.source}
+  result["rollout"] = rollout_section(critic, flown, config.rollout, workdir)
+  horizon = result["rollout"]["horizon"]
+  p = 0
+  if config.reactive:
+    from broncho_jax.eval import policies
+    p = int(policies.policy_logits(config.reactive)[1])
+  ds = ds_lib.draw_decisions(flown, int(config.decisions.n), seed=int(config.decisions.seed),
+                             history=max(p, critic.context_frames - 1))
+  picks = critic_picks(critic, ds, horizon)
+  dec: dict[str, Any] = {"n": len(ds), "critic": ds_lib.accuracy(ds, picks)["accuracy"],
+                         "always_forward": ds_lib.accuracy(ds, ds_lib.always_forward_picks(ds))["accuracy"],
+                         "random": 0.5, "reactive_top1": None, "critic_detail": ds_lib.accuracy(ds, picks),
+                         "critic_ddim_steps": critic.ddim_steps, "categories": ds_lib.category_counts(ds),
+                         "random_note": "expected accuracy of a coin: every decision has one acceptable candidate "
+                                        "of two"}
+  if config.reactive:
+    rp = reactive_picks(config.reactive, ds)
+    dec["reactive_top1"] = ds_lib.accuracy(ds, rp)["accuracy"]
+    dec["reactive_detail"] = ds_lib.accuracy(ds, rp)
+  result["decisions"] = dec
+  result["ddim_agreement"] = agreement_section(critic, ds, horizon, config.agreement)
+  result["seconds"] = round(time.time() - t0, 1)
+  with open(os.path.join(workdir, RESULT_FILE), "w") as f:
+    json.dump(result, f, indent=2)
+  return result

@@ -1,0 +1,112 @@
+"""The critic-quality evaluation end to end on the held-out phantom (tiny variant, untrained critic), the
+decision set's construction, and the critic's DDPM path against an independent route to the same chain."""
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from broncho_jax import configs
+from broncho_jax.actions import Action
+from broncho_jax.agents import critic as critic_lib
+from broncho_jax.eval import critic_quality, decision_set as ds_lib
+from broncho_jax.export import critic as critic_export
+from broncho_jax.metrics import lpips as lpips_lib
+from broncho_jax.models import diffusion, dit as dit_lib
+
+
+@pytest.fixture(scope="module")
+def config():
+  return configs.load_config("experiments/critic_quality.py:tiny")
+
+
+@pytest.fixture(scope="module")
+def flown(config):
+  return critic_quality.fly(config)
+
+
+def test_decisions_have_one_acceptable_candidate_and_forward_half_the_time(flown):
+  ds = ds_lib.draw_decisions(flown, 8, seed=3, history=1)
+  rows = np.arange(len(ds))
+  ok = ds.acceptable[rows[:, None], ds.candidates]                       # (N, 2) acceptability of each column
+  assert np.all(ok.sum(1) == 1) and np.all(ok[rows, ds.good])
+  assert np.all((ds.candidates == int(Action.FORWARD)).sum(1) == 1)
+  assert ds.forward_good().mean() == 0.5
+  assert ds_lib.accuracy(ds, ds_lib.always_forward_picks(ds))["accuracy"] == 0.5
+  assert ds.categories.any(1).all()
+  assert ds.history.shape == (8, 2, 64, 85, 3) and ds.goal.shape == (8, 64, 85, 3) and ds.history.dtype == np.uint8
+  assert ds_lib.accuracy(ds, ds.good)["accuracy"] == 1.0 and ds_lib.accuracy(ds, 1 - ds.good)["accuracy"] == 0.0
+  with pytest.raises(ValueError):
+    ds_lib.draw_decisions(flown, 7)
+
+
+def test_candidate_order_is_shuffled(flown):
+  ds = ds_lib.draw_decisions(flown, 16, seed=0)
+  assert 0 < ds.good.mean() < 1
+
+
+def test_state_categories_on_a_hand_made_record():
+  rec = {"valid": np.ones((1, 10), bool), "branch": np.asarray([[0] * 5 + [1] * 5]),
+         "perturbed": np.zeros((1, 10), bool)}
+  rec["perturbed"][0, 1] = True
+  clear = np.ones((1, 10), bool)
+  clear[0, 8] = False
+  cats = ds_lib.state_categories(rec, clear, bifurcation_steps=1)
+  assert np.flatnonzero(cats[0, :, 0]).tolist() == [4, 5, 6]     # the crossing at step 5, +-1
+  assert np.flatnonzero(cats[0, :, 1]).tolist() == [8]
+  assert np.flatnonzero(cats[0, :, 2]).tolist() == [2, 3]        # two steps after the perturbed step 1
+
+
+def test_critic_quality_json_end_to_end(config, flown, tmp_path):
+  res = critic_quality.run(config, str(tmp_path), flown=flown)
+  on_disk = json.load(open(tmp_path / critic_quality.RESULT_FILE))
+  assert on_disk["decisions"]["n"] == res["decisions"]["n"] == config.decisions.n
+  roll = on_disk["rollout"]
+  for name in ("model", "copy_last", "shift_last"):
+    assert {"lpips", "ssim", "psnr", "by_horizon", "by_action"} <= set(roll[name])
+    assert set(roll[name]["by_horizon"]) == {"1", "2"}
+  # Knowing the motion helps on bends (the homography is exact for a rotation): measured, so it can fail.
+  for a in ("left", "right", "up", "down"):
+    assert roll["shift_last"]["by_action"][a]["lpips"] < roll["copy_last"]["by_action"][a]["lpips"]
+  dec = on_disk["decisions"]
+  assert dec["always_forward"] == 0.5 and dec["random"] == 0.5 and 0.0 <= dec["critic"] <= 1.0
+  assert dec["reactive_top1"] is None
+  agree = on_disk["ddim_agreement"]
+  assert agree["default"] in (1, 2) and all(0.0 <= agree[k] <= 1.0 for k in ("1", "2"))
+  assert on_disk["weights"] == "random init"
+  assert os.path.getsize(tmp_path / critic_quality.GRID_FILE) > 1000
+
+
+def test_ddpm_decision_equals_ddim_with_eta_one_over_every_step():
+  """sampler='ddpm' is the paper's chain: DDIM with eta=1 over all T steps draws the same noise and is the
+  same update (Song et al.), computed here through the other sampler."""
+  vae_cfg, wm_cfg = critic_export.experiment_configs("tiny")
+  wm_cfg.diffusion.num_timesteps = 20
+  lp = lpips_lib.load_lpips("alex")
+  params = critic_export.params_from_configs(vae_cfg, wm_cfg, lpips=lp)
+  # adaLN-Zero predicts exactly zero noise at init, which would make any two samplers agree: perturb it.
+  leaves, tree = jax.tree.flatten(params.dit)
+  keys = jax.random.split(jax.random.key(1), len(leaves))
+  dit = jax.tree.unflatten(tree, [x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
+  params = params.__class__(**{**params.__dict__, "dit": dit})
+  rng = np.random.default_rng(0)
+  hist = rng.integers(0, 256, (1, 64, 85, 3), dtype=np.uint8)
+  target = rng.integers(0, 256, (64, 85, 3), dtype=np.uint8)
+  cands = np.asarray([[0, 0], [2, 2], [3, 3]], np.int32)
+  key = critic_lib.critic_key(0)
+  scores, best = critic_lib.rank_candidates(params, hist, cands, target, key, sampler="ddpm")
+  from flax import nnx
+  vae = nnx.merge(params.vae_graphdef, params.vae)
+  z = vae.encode(jnp.asarray(hist, jnp.float32) / 255.0)
+  win = diffusion.sample_candidates(dit_lib.make_model_fn(params.dit_graphdef, params.dit), z, jnp.asarray(cands), key,
+                                    diffusion.Schedule(**params.schedule), sampler="ddim", steps=20, eta=1.0)
+  ref = lpips_lib.lpips_distance(lp, vae.decode(win[:, -1]), jnp.broadcast_to(jnp.asarray(target, jnp.float32) / 255.0,
+                                                                               (3, 64, 85, 3)))
+  np.testing.assert_allclose(np.asarray(scores), np.asarray(ref), rtol=1e-3, atol=1e-4)
+  assert int(best) == int(np.argmin(np.asarray(ref)))
+  ddim, _ = critic_lib.rank_candidates(params, hist, cands, target, key, ddim_steps=4)
+  assert not np.allclose(np.asarray(ddim), np.asarray(scores))
+  with pytest.raises(ValueError):
+    critic_lib.Critic(params, sampler="pndm")
