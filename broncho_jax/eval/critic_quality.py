@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from broncho_jax.agents.critic import Critic, CriticParams
+from broncho_jax.agents.critic import Critic, CriticParams, rank_candidates
 from broncho_jax.eval import decision_set as ds_lib, rollout_quality as rq
 from broncho_jax.models import diffusion, dit as dit_lib
 
@@ -82,14 +82,37 @@ def rollout_section(critic: Critic, flown, cfg, workdir: str) -> dict:
   return out
 
 
-def critic_picks(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, limit: int | None = None) -> np.ndarray:
-  """Column (0/1) of the critic's pick per decision; candidates hold their action for `horizon` steps."""
+@functools.partial(jax.jit, static_argnames=("sampler", "ddim_steps", "clip_x0"))
+def _batched_best(params: CriticParams, hist_NxPxHxWx3, cands_NxCxS, goal_NxHxWx3, key, *, sampler: str,
+                  ddim_steps: int, clip_x0: float | None) -> jax.Array:
+  # The deployed decision (agents/critic.py) vmapped over decisions: the same function, wider matmuls. On this
+  # CPU a lone decision of 2 candidates keeps the DiT's matmuls too small to use the cores; the DDPM chain
+  # (T denoising steps per decision) is where that matters.
+  one = lambda h, c, g: rank_candidates(params, h, c, g, key, ddim_steps=ddim_steps, sampler=sampler,  # noqa: E731
+                                        clip_x0=clip_x0)[1]
+  return jax.vmap(one)(hist_NxPxHxWx3, cands_NxCxS, goal_NxHxWx3)
+
+
+def critic_picks(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, limit: int | None = None, *,
+                 sampler: str | None = None, ddim_steps: int | None = None, batch: int = 8) -> np.ndarray:
+  """Column (0/1) of the critic's pick per decision; candidates hold their action for `horizon` steps.
+  `sampler` / `ddim_steps` default to the critic's own; decisions go `batch` at a time (the last padded)."""
+  n = len(ds) if limit is None else min(int(limit), len(ds))
+  batch = min(batch, n)   # a padded row costs as much as a real one (the DDPM chain: T model calls)
+  hist = ds.history[:n, -critic.context_frames:]
+  cands = np.repeat(ds.candidates[:n, :, None], horizon, axis=2).astype(np.int32)
+  goal = ds.goal[:n]
   picks = []
-  for i in range(len(ds) if limit is None else min(limit, len(ds))):
-    cands = np.repeat(ds.candidates[i][:, None], horizon, axis=1)
-    _, best = critic(ds.history[i], cands, ds.goal[i])
-    picks.append(int(best))
-  return np.asarray(picks, np.int32)
+  for s in range(0, n, batch):
+    h, c, g = hist[s:s + batch], cands[s:s + batch], goal[s:s + batch]
+    pad = batch - len(h)
+    if pad:
+      h, c, g = (np.concatenate([x, np.repeat(x[-1:], pad, 0)]) for x in (h, c, g))
+    best = _batched_best(critic.params, jnp.asarray(h), jnp.asarray(c), jnp.asarray(g), critic.key,
+                         sampler=sampler or critic.sampler, ddim_steps=int(ddim_steps or critic.ddim_steps),
+                         clip_x0=critic.clip_x0)
+    picks.append(np.asarray(best)[:batch - pad])
+  return np.concatenate(picks).astype(np.int32)
 
 
 def reactive_picks(source: str, ds: ds_lib.DecisionSet, batch: int = 16) -> np.ndarray:
@@ -101,17 +124,22 @@ def reactive_picks(source: str, ds: ds_lib.DecisionSet, batch: int = 16) -> np.n
     hist = np.concatenate([np.repeat(hist[:, :1], p + 1 - hist.shape[1], 1), hist], axis=1)
   logits = np.concatenate([np.asarray(logits_fn(hist[s:s + batch], ds.goal[s:s + batch]))
                            for s in range(0, len(ds), batch)])
-  return np.argmax(np.take_along_axis(logits, ds.candidates, axis=1), axis=1).astype(np.int32)
+  return preference_picks(logits, ds.candidates)
+
+
+def preference_picks(logits_Nx7: np.ndarray, candidates_Nx2: np.ndarray) -> np.ndarray:
+  """Column of the candidate whose first action has the higher logit (the agent's top-1 among the two)."""
+  return np.argmax(np.take_along_axis(np.asarray(logits_Nx7), candidates_Nx2, axis=1), axis=1).astype(np.int32)
 
 
 def agreement_section(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, cfg) -> dict:
   n = min(int(cfg.n), len(ds))
   t0 = time.perf_counter()
-  ddpm = critic_picks(Critic(critic.params, seed=critic.seed, sampler="ddpm"), ds, horizon, n)
+  ddpm = critic_picks(critic, ds, horizon, n, sampler="ddpm")
   out: dict[str, Any] = {"n": n, "ddpm_seconds_per_decision": (time.perf_counter() - t0) / max(n, 1),
                          "ddpm_accuracy": float(np.mean(ddpm == ds.good[:n]))}
   for k in cfg.ddim_steps:
-    picks = critic_picks(Critic(critic.params, seed=critic.seed, ddim_steps=int(k)), ds, horizon, n)
+    picks = critic_picks(critic, ds, horizon, n, sampler="ddim", ddim_steps=int(k))
     out[str(int(k))] = float(np.mean(picks == ddpm))
   ks = [int(k) for k in cfg.ddim_steps]
   passing = [k for k in ks if out[str(k)] >= float(cfg.threshold)]
@@ -143,7 +171,14 @@ def run(config, workdir: str, flown: ds_lib.HeldoutFlights | None = None) -> dic
   flown = flown or fly(config)
   result: dict[str, Any] = {"weights": critic.source.get("weights", "trained"), "variant": str(config.variant),
                             "world": flown.source}
+  path = os.path.join(workdir, RESULT_FILE)
+
+  def write():   # after every section: on a loaded CPU the DDPM chain is long, the sections before it are kept
+    with open(path, "w") as f:
+      json.dump(dict(result, seconds=round(time.time() - t0, 1)), f, indent=2)
+
   result["rollout"] = rollout_section(critic, flown, config.rollout, workdir)
+  write()
   horizon = result["rollout"]["horizon"]
   p = 0
   if config.reactive:
@@ -163,8 +198,8 @@ def run(config, workdir: str, flown: ds_lib.HeldoutFlights | None = None) -> dic
     dec["reactive_top1"] = ds_lib.accuracy(ds, rp)["accuracy"]
     dec["reactive_detail"] = ds_lib.accuracy(ds, rp)
   result["decisions"] = dec
+  write()
   result["ddim_agreement"] = agreement_section(critic, ds, horizon, config.agreement)
   result["seconds"] = round(time.time() - t0, 1)
-  with open(os.path.join(workdir, RESULT_FILE), "w") as f:
-    json.dump(result, f, indent=2)
+  write()
   return result

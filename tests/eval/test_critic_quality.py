@@ -47,6 +47,11 @@ def test_candidate_order_is_shuffled(flown):
   assert 0 < ds.good.mean() < 1
 
 
+def test_preference_picks_take_the_higher_logit_of_the_two_candidates():
+  logits = np.asarray([[5.0, 0, 1, 2, 0, 0, 9], [0.0, 0, 3, 1, 0, 0, 9]])   # switch (9) is no candidate
+  assert critic_quality.preference_picks(logits, np.asarray([[3, 0], [0, 2]])).tolist() == [1, 1]
+
+
 def test_state_categories_on_a_hand_made_record():
   rec = {"valid": np.ones((1, 10), bool), "branch": np.asarray([[0] * 5 + [1] * 5]),
          "perturbed": np.zeros((1, 10), bool)}
@@ -79,18 +84,29 @@ def test_critic_quality_json_end_to_end(config, flown, tmp_path):
   assert os.path.getsize(tmp_path / critic_quality.GRID_FILE) > 1000
 
 
-def test_ddpm_decision_equals_ddim_with_eta_one_over_every_step():
-  """sampler='ddpm' is the paper's chain: DDIM with eta=1 over all T steps draws the same noise and is the
-  same update (Song et al.), computed here through the other sampler."""
+def _perturbed_tiny_params(lp, timesteps: int = 20):
   vae_cfg, wm_cfg = critic_export.experiment_configs("tiny")
-  wm_cfg.diffusion.num_timesteps = 20
-  lp = lpips_lib.load_lpips("alex")
+  wm_cfg.diffusion.num_timesteps = timesteps
   params = critic_export.params_from_configs(vae_cfg, wm_cfg, lpips=lp)
   # adaLN-Zero predicts exactly zero noise at init, which would make any two samplers agree: perturb it.
   leaves, tree = jax.tree.flatten(params.dit)
   keys = jax.random.split(jax.random.key(1), len(leaves))
   dit = jax.tree.unflatten(tree, [x + 0.05 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)])
-  params = params.__class__(**{**params.__dict__, "dit": dit})
+  return params.__class__(**{**params.__dict__, "dit": dit})
+
+
+def test_batched_picks_are_the_critics_own_decisions(flown):
+  ds = ds_lib.draw_decisions(flown, 6, seed=1)
+  critic = critic_lib.Critic(_perturbed_tiny_params(lpips_lib.load_lpips("alex")), ddim_steps=3)
+  own = [critic(ds.history[i], np.repeat(ds.candidates[i][:, None], 2, axis=1), ds.goal[i])[1] for i in range(6)]
+  assert critic_quality.critic_picks(critic, ds, 2, batch=4).tolist() == own
+
+
+def test_ddpm_decision_equals_ddim_with_eta_one_over_every_step():
+  """sampler='ddpm' is the paper's chain: DDIM with eta=1 over all T steps draws the same noise and is the
+  same update (Song et al.), computed here through the other sampler."""
+  lp = lpips_lib.load_lpips("alex")
+  params = _perturbed_tiny_params(lp)
   rng = np.random.default_rng(0)
   hist = rng.integers(0, 256, (1, 64, 85, 3), dtype=np.uint8)
   target = rng.integers(0, 256, (64, 85, 3), dtype=np.uint8)
