@@ -23,6 +23,7 @@ SPECS += [f"reactive.py:small,corpus={c}" for c in ("phantom", "phantoms", "phan
 SPECS += ["reactive.py:cpu", "reactive.py:tiny_cpu", "reactive.py:cpu,corpus=phantoms_dense@6+phantoms_relabel@1"]
 SPECS += [f"closed_loop_{name}.py:{v}" for name in ("phantom", "lens", "exvivo", "invivo", "ablations")
           for v in ("small", "paper", "tiny")]
+SPECS += [f"critic_quality.py:{v}" for v in ("small", "tiny")] + ["critic_quality.py:small,vae=/v,dit=/d,bundle=/b"]
 SPECS += [f"ablation_data_scaling.py:{arm},synthetic=/syn,untranslated=/raw"
           for arm in ("manual", "synthetic", "exvivo", "untranslated")]
 SPECS += [f"hierarchy_curve.py:{v}" for v in ("small", "quick", "tiny")]
