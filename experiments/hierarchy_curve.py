@@ -7,15 +7,21 @@ Controllable reactive agents (eval/controllable.py) fly the held-out phantom (hu
 random errors at rates 0.1-0.5 and left/right mirrored at bifurcations, each flown by the agent alone, the
 paper's hierarchy and ours (eval/curve.py). `small` is sized to finish within 20 minutes on a 2-core CPU:
 five targets across both lungs and all five lobes, 300 steps (the expert needs 119-178 to the phantom's
-targets). `quick` is a third of it. `tiny` is the test's: one target, one rate, a few steps.
+targets), random 0.1-0.5 and mirrored 1.0. `quick` is a third of it. `tiny` is the test's: one target, one
+rate, a few steps.
 """
 import ml_collections
 
 from broncho_jax.constants import HELDOUT_PHANTOM_SEED
 
 VARIANTS = {
+    # One target per lobe (right upper, middle, lower; left upper, lower), fixed before any row was flown.
+    # Six rows x three methods = 18 batched flights of five scopes, about 10 minutes on an idle 2-core CPU
+    # (the quick variant's 247 s for 12 flights of three, scaled by scopes). Mirrored runs first and at 1.0 only
+    # (0.5 dropped to fit the budget): it is the row the strategic side has the hardest time with, and a run
+    # cut short keeps the rows it finished.
     "small": {"targets": ["RB1", "RB4", "RB10", "LB3", "LB9"], "max_steps": 300,
-              "errors": [("random", [0.1, 0.2, 0.3, 0.4, 0.5]), ("mirrored", [0.5, 1.0])]},
+              "errors": [("mirrored", [1.0]), ("random", [0.3, 0.1, 0.5, 0.2, 0.4])]},
     # A third of small's work (three targets, four rows) for a CPU shared with a training job.
     "quick": {"targets": ["RB1", "RB10", "LB9"], "max_steps": 300,
               "errors": [("random", [0.1, 0.3, 0.5]), ("mirrored", [1.0])]},

@@ -17,7 +17,19 @@ normalised correlation (metrics/correlation.py). From that node:
   dense     the node's prior, when it differs from the reactive top-1 and lies inside the reactive top-K:
             executed (the paper's consensus rule, applied at every cycle instead of on triggers, since the
             prior now describes the place the scope is at). Outside the top-K the reactive action stands: a
-            prior is never forced against what the camera shows.
+            prior is never forced against what the camera shows;
+  servo     (an option, off: it did not help) the side of a left/right turn read from the images, not the node:
+            when the node's prior or the reactive top-1 is a left/right turn and the live lumen (centroid of the
+            darkest `servo_quantile` of the grey frame) sits more than `servo_margin` of the frame width right
+            (left) of the lumen in the view of node k + `servo_lookahead`, the prior is right (left). Why it was
+            tried: the node's action is the planning flight's, from the planning flight's pose; once the scope
+            has turned too far, the node still says "left" where the scope must come back right, and a mirrored
+            agent says "left" too. On the mirrored-1.0 flights of RB1 and LB9 without it, the offset's sign
+            matched the expert's side on 232 of 241 left/right cycles, but 202 of those were one stuck RB1
+            stretch (offset 0.74, the lumen at the frame's edge); at the splits themselves the two openings make
+            the centroid ambiguous. Flown (quick targets, mirrored 1.0): margin 0.05 0/3 (the localiser then
+            swings between look-alike nodes and the side flips every cycle), 0.3 1/3 (RB1 caught in a two-cycle
+            left/right loop between nodes 65 and 67), the same 1/3 as without.
 
 Each part is an option (`NavigatorConfig`) so an ablation can switch it off. `decide` returns (a Decision or
 None when the reactive agent and the paper's rules should decide the cycle, the proposals made this cycle by
@@ -33,7 +45,7 @@ from broncho_jax.actions import NUM_ACTIONS, Action
 from broncho_jax.agents.consensus import Decision
 from broncho_jax.metrics.correlation import ncc_features
 
-SWITCH = int(Action.SWITCH)
+SWITCH, LEFT, RIGHT = int(Action.SWITCH), int(Action.LEFT), int(Action.RIGHT)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +57,22 @@ class NavigatorConfig:
   ahead: int = 6                  # node per cycle, so a narrow window keeps look-alike views far away out
   veto_margin: int = 4
   resync_margin: int = 4
+  servo: bool = False
+  servo_quantile: float = 0.1     # the darkest tenth of the frame: the far lumen, in both styles
+  servo_lookahead: int = 1        # the view one node on: where the turn is heading
+  servo_margin: float = 0.05      # of the frame width (about 4 pixels at 85)
+
+
+def lumen_x(frames: np.ndarray, quantile: float = 0.1) -> np.ndarray:
+  """Horizontal centroid in [-0.5, 0.5] of the darkest `quantile` of each grey frame ((N, H, W, 3) or (H, W, 3)
+  uint8): where the far lumen is. Dark is deep in both the live and the virtual style; the texture is not."""
+  g = np.asarray(frames, np.float32)
+  g = (g[None] if g.ndim == 3 else g).mean(-1)
+  n, _, w = g.shape
+  flat = g.reshape(n, -1)
+  dark = flat <= np.quantile(flat, quantile, axis=1, keepdims=True)
+  xs = np.broadcast_to(np.arange(w, dtype=np.float32)[None, None], g.shape).reshape(n, -1)
+  return (dark * xs).sum(1) / np.maximum(dark.sum(1), 1) / w - 0.5
 
 
 class TopologicalLocaliser:
@@ -80,6 +108,7 @@ class DenseNavigator:
       raise ValueError(f"topk must be in 1..{NUM_ACTIONS}, got {cfg.topk}")
     self.cfg = cfg
     self.localiser = TopologicalLocaliser(node_views, cfg.back, cfg.ahead)
+    self.node_x = lumen_x(node_views, cfg.servo_quantile) if cfg.servo else None
 
   def reset(self) -> None:
     self.localiser.reset(0)
@@ -98,6 +127,12 @@ class DenseNavigator:
     goal_node, last = int(self.subgoal_nodes[j]), j >= len(self.subgoal_nodes) - 1
     prior = self.prior(k)
     info = {"node": k, "similarity": sim, "subgoal_node": goal_node, "prior": prior}
+    if cfg.servo and (prior in (LEFT, RIGHT) or top1 in (LEFT, RIGHT)):
+      ahead = min(k + cfg.servo_lookahead, len(self.node_x) - 1)
+      dx = float(lumen_x(frame, cfg.servo_quantile)[0] - self.node_x[ahead])
+      if abs(dx) > cfg.servo_margin:
+        prior = RIGHT if dx > 0 else LEFT
+        info.update(prior=prior, servo_dx=dx)
     top = ranked[: cfg.topk]
     if cfg.oversight:
       if top1 == SWITCH and k < goal_node - cfg.veto_margin:

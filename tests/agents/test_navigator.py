@@ -4,7 +4,7 @@ import pytest
 
 from broncho_jax.actions import Action
 from broncho_jax.agents.consensus import Consensus, StrategicProposal
-from broncho_jax.agents.navigator import DenseNavigator, NavigatorConfig, TopologicalLocaliser
+from broncho_jax.agents.navigator import DenseNavigator, NavigatorConfig, TopologicalLocaliser, lumen_x
 from broncho_jax.metrics.correlation import ncc
 
 F, B, L, R, U, D, S = (int(a) for a in Action)
@@ -109,3 +109,34 @@ def test_critic_ranks_every_differing_candidate_when_asked():
   d = Consensus(critic=critic, rank_all=True).decide(ranked, F, plan)
   assert seen[-1][:, 0].tolist() == [B, F, R, U, D, L] and seen[-1].shape == (6, 5)
   assert d.action == L and d.source == "critic" and d.info["winner"] == "reactive_topk"
+
+
+def lumen_views(xs, ys):
+  """A bright wall darkening smoothly into one lumen per frame, centred at (x, y) pixels."""
+  yy, xx = np.mgrid[:64, :85]
+  out = [20 + 160 * (1 - np.exp(-((yy - y) ** 2 + (xx - x) ** 2) / 150.0)) for x, y in zip(xs, ys)]
+  return np.repeat(np.asarray(out, np.uint8)[..., None], 3, -1)
+
+
+def test_lumen_x_is_the_dark_centroid_across_the_width():
+  x = lumen_x(lumen_views([10, 42, 75], [30, 30, 30]), quantile=0.05)
+  assert x[0] < -0.3 and abs(x[1]) < 0.02 and x[2] > 0.3
+
+
+def test_servo_reads_the_side_of_a_turn_from_the_images_not_the_node():
+  # Every node of the planning flight turns left, its lumen centred; the scope has turned too far left, so the
+  # lumen it sees sits right of the plan's. A reactive agent that turns left again (the wrong way) is overruled
+  # by the servo's right turn, ranked 2nd; without the servo the node's left agrees with it and nothing changes.
+  ys = [8 + 2 * k for k in range(20)]
+  v = lumen_views([42] * 20, ys)
+  live = lumen_views([62], [ys[5]])[0]
+  acts = [L] * 19 + [S]
+  on = DenseNavigator(v, acts, [19], NavigatorConfig(oversight=False, servo=True))
+  on.localiser.reset(5)
+  d, props = on.decide([L, R, F, U, D, B, S], live, 0)
+  assert d.source == "dense_preop" and d.action == R and d.info["servo_dx"] > 0.05 and props == {"dense_preop": R}
+  off = DenseNavigator(v, acts, [19], NavigatorConfig(oversight=False))   # the default
+  off.localiser.reset(5)
+  assert off.decide([L, R, F, U, D, B, S], live, 0) == (None, {})
+  on.localiser.reset(5)   # lumen where the plan has it: the node's left stands
+  assert on.decide([L, R, F, U, D, B, S], lumen_views([42], [ys[5]])[0], 0) == (None, {})
