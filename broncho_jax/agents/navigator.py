@@ -30,7 +30,17 @@ normalised correlation (metrics/correlation.py). From that node:
             the centroid ambiguous. Flown (quick targets, mirrored 1.0): margin 0.05 0/3 (the localiser then
             swings between look-alike nodes and the side flips every cycle), 0.3 1/3 (RB1 caught in a two-cycle
             left/right loop between nodes 65 and 67), the same 1/3 as without.
-
+  heading   (an option, off: it did not help) dead reckoning of the left/right turns against the plan's:
+            the planning flight's net right-minus-left turns up to node k + `heading_lookahead`, minus the net
+            turns executed so far (`record`, called by the controller with every executed action). When the
+            reactive top-1 is a left/right turn and the scope has turned `heading_margin` or more steps further
+            to one side than the plan had by then, the prior is the turn back. The relocalised node's own
+            action cannot do this: on RB1's mirrored flight, 203 of 207 near-split cycles whose expert label
+            was left/right had that label at no node within 8 of the match (the scope off the plan's line,
+            which the plan never had to correct); the node neither lagged nor led (LB9: 15 of 30 at the node itself, 6 one node on).
+            Flown (quick targets, mirrored 1.0): 1/3, as without. It never fired on RB1: while the scope
+            over-turned left, the matched node ran on 67 -> 82 (the plan's later views, taken after its own left
+            turns, look like the over-turned live view), so the plan's turns kept pace with the executed ones.
 Each part is an option (`NavigatorConfig`) so an ablation can switch it off. `decide` returns (a Decision or
 None when the reactive agent and the paper's rules should decide the cycle, the proposals made this cycle by
 component) so the caller's decision log can count who proposed what. Numpy and rank-0 leaves only.
@@ -61,6 +71,9 @@ class NavigatorConfig:
   servo_quantile: float = 0.1     # the darkest tenth of the frame: the far lumen, in both styles
   servo_lookahead: int = 1        # the view one node on: where the turn is heading
   servo_margin: float = 0.05      # of the frame width (about 4 pixels at 85)
+  heading: bool = False
+  heading_lookahead: int = 2      # the plan's turns a little ahead count: a turn is due before its node
+  heading_margin: int = 2         # steps; one step of slack for the localiser's node jitter
 
 
 def lumen_x(frames: np.ndarray, quantile: float = 0.1) -> np.ndarray:
@@ -109,9 +122,18 @@ class DenseNavigator:
     self.cfg = cfg
     self.localiser = TopologicalLocaliser(node_views, cfg.back, cfg.ahead)
     self.node_x = lumen_x(node_views, cfg.servo_quantile) if cfg.servo else None
+    # Net right-minus-left turns of the planning flight before each node (index N: the whole flight).
+    side = (self.node_actions == RIGHT).astype(int) - (self.node_actions == LEFT).astype(int)
+    self.plan_turns = np.concatenate([[0], np.cumsum(side)])
+    self.turns = 0
 
   def reset(self) -> None:
     self.localiser.reset(0)
+    self.turns = 0
+
+  def record(self, action) -> None:
+    """The action executed this cycle (by whichever component), for the heading's dead reckoning."""
+    self.turns += int(action == RIGHT) - int(action == LEFT) if action is not None else 0
 
   def prior(self, k: int) -> int:
     """The expert's motion at node k of the planning flight; its last node (the final switch) has none, so the
@@ -133,6 +155,11 @@ class DenseNavigator:
       if abs(dx) > cfg.servo_margin:
         prior = RIGHT if dx > 0 else LEFT
         info.update(prior=prior, servo_dx=dx)
+    if cfg.heading and top1 in (LEFT, RIGHT):
+      owed = int(self.plan_turns[min(k + cfg.heading_lookahead, len(self.node_actions))]) - self.turns
+      if abs(owed) >= cfg.heading_margin:
+        prior = RIGHT if owed > 0 else LEFT
+        info.update(prior=prior, heading_owed=owed)
     top = ranked[: cfg.topk]
     if cfg.oversight:
       if top1 == SWITCH and k < goal_node - cfg.veto_margin:

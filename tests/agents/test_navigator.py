@@ -140,3 +140,23 @@ def test_servo_reads_the_side_of_a_turn_from_the_images_not_the_node():
   assert off.decide([L, R, F, U, D, B, S], live, 0) == (None, {})
   on.localiser.reset(5)   # lumen where the plan has it: the node's left stands
   assert on.decide([L, R, F, U, D, B, S], lumen_views([42], [ys[5]])[0], 0) == (None, {})
+
+
+def test_heading_turns_back_once_the_scope_has_turned_further_than_the_plan():
+  v = views(30)
+  acts = [F] * 5 + [R, R] + [F] * 22 + [S]   # the plan turns right twice at nodes 5-6, else goes straight
+  on = DenseNavigator(v, acts, [10, 29], NavigatorConfig(oversight=False, heading=True))
+  for a in (L, L, L):                          # the scope was turned left three times (the plan: never)
+    on.record(a)
+  on.localiser.reset(3)
+  d, _ = on.decide([L, R, F, U, D, B, S], v[3], 0)   # the plan owes +3 (right): the turn back
+  assert d.source == "dense_preop" and d.action == R and d.info["heading_owed"] == 3
+  off = DenseNavigator(v, acts, [10, 29], NavigatorConfig(oversight=False))
+  off.localiser.reset(3)
+  assert off.decide([L, R, F, U, D, B, S], v[3], 0)[0].action == F   # the node's own prior, ranked 3rd
+  on.record(R), on.record(R)                   # net turns now -1
+  on.localiser.reset(0)
+  d, _ = on.decide([L, R, F, U, D, B, S], v[0], 0)   # node 0 + lookahead 2: the plan has 0 turns, owed 1
+  assert d.action == F and "heading_owed" not in d.info
+  on.reset()
+  assert on.turns == 0
