@@ -37,7 +37,8 @@ normalised correlation (metrics/correlation.py). From that node:
             to one side than the plan had by then, the prior is the turn back. The relocalised node's own
             action cannot do this: on RB1's mirrored flight, 203 of 207 near-split cycles whose expert label
             was left/right had that label at no node within 8 of the match (the scope off the plan's line,
-            which the plan never had to correct); the node neither lagged nor led (LB9: 15 of 30 at the node itself, 6 one node on).
+            which the plan never had to correct); the node neither lagged nor led (LB9: 15 of 30 at the node
+            itself, 6 one node on).
             Flown (quick targets, mirrored 1.0): 1/3, as without. It never fired on RB1: while the scope
             over-turned left, the matched node ran on 67 -> 82 (the plan's later views, taken after its own left
             turns, look like the over-turned live view), so the plan's turns kept pace with the executed ones.
