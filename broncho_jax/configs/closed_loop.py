@@ -33,9 +33,14 @@ def method(name: str, kind: str, workdir: str = "", **options) -> dict:
 
 
 def baseline_methods(a: dict) -> list[dict]:
-  """The paper's comparison: expert, GNM, ViNT (the reactive agent alone) and ours (the full hierarchy)."""
+  """The paper's comparison: expert, GNM, ViNT (the reactive agent alone) and ours (the full hierarchy).
+
+  Ours runs the paper's strategic rules (keyframe priors, triggers, top-K consensus): with the trained reference
+  agent they measured 11/17 on the held-out phantom against 3/17 for the dense navigator (agents/navigator.py),
+  whose relocalised prior was acceptable on only 9% of the cycles it decided once the agent drifted off the
+  planned path, though it rescues the controllable agents of the hierarchy curve (the ablations fly both)."""
   return [method("expert", "expert"), method("gnm", "gnm", a["gnm"]), method("vint", "reactive", a["reactive"]),
-          method("ours", "ours", a["reactive"], hierarchy="ours")]
+          method("ours", "ours", a["reactive"], hierarchy="paper")]
 
 
 def closed_loop_config(name: str, a: dict, world: dict, methods: list[dict], *, seeds=(0,),
