@@ -8,7 +8,8 @@ agent of round r-1 on the training phantoms (`workflows/dagger.py`: the expert's
 probability beta_r = beta * decay^(r-1), the expert's label recorded at every visited state), builds the
 recordings as a user dataset, adds it to the mixture (every earlier round's recordings stay in: DAgger
 aggregates; each round's weight defaults to the expert corpus's total weight, so a round's ~20k recorded
-states are not drowned by the corpus's own), and fine-tunes from round r-1's weights (`init_from`) with a fresh schedule of `round_steps`.
+states are not drowned by the corpus's own), and fine-tunes from round r-1's weights (`init_from`) with a
+fresh schedule of `round_steps`.
 
 Closed-loop figures per round go to `W/dagger.json`: the flights of the collection itself (training trees, the
 mixed policy) and, with `--eval-targets`, the round's agent alone on the held-out phantom (seed 1000), greedy,
@@ -44,11 +45,16 @@ def _heldout_flights(run: str, targets: list[str], max_steps: int, seed: int) ->
                             "mean_actions", "targets", "max_generation")}
 
 
-def _train(config, run: str) -> dict:
+def _train(config, run: str) -> None:
   from broncho_jax.train import loop, tasks
   if not _complete(run, int(config.train.steps)):
     loop.train(config, run, tasks.get_task(config.task), progress=False)
-  return {"run": run, "steps": int(config.train.steps)}
+
+
+def _write_log(log: dict, path: str) -> None:
+  with open(path + ".tmp", "w") as f:
+    json.dump(log, f, indent=2)
+  os.replace(path + ".tmp", path)   # a killed loop never leaves half a log
 
 
 def iterate(config, workdir: str, *, rounds: int, trees: list[int], round_steps: int, data_dir: str,
@@ -66,9 +72,7 @@ def iterate(config, workdir: str, *, rounds: int, trees: list[int], round_steps:
 
   def record(row: dict) -> None:
     log["rounds"] = [r for r in log["rounds"] if r["round"] != row["round"]] + [row]
-    with open(log_path + ".tmp", "w") as f:
-      json.dump(log, f, indent=2)
-    os.replace(log_path + ".tmp", log_path)   # a killed loop never leaves half a log
+    _write_log(log, log_path)
     print(json.dumps(row), file=sys.stderr, flush=True)
 
   t0 = time.time()
@@ -110,8 +114,7 @@ def iterate(config, workdir: str, *, rounds: int, trees: list[int], round_steps:
       record(row)
     prev = run
   log["final"] = prev
-  with open(log_path, "w") as f:
-    json.dump(log, f, indent=2)
+  _write_log(log, log_path)
   return log
 
 
