@@ -18,6 +18,11 @@ BENCHMARK_INSTANCES = 2000
 SHARD_INSTANCES = 2048
 
 
+# The recovery + goal-relabel generation (data_pipeline/relabel.py) that demos_phantoms_relabel and its dense
+# twin share: 30% of due switches missed, 30% of flights relabelled toward the next subgoal, 4 other targets.
+RELABEL_OVERRIDES = (("miss_switch", 0.3), ("relabel_next_goal", 0.3), ("relabel_other_targets", 4))
+
+
 @dataclasses.dataclass(frozen=True)
 class DatasetSpec:
   name: str                     # the CLI's --dataset
@@ -51,14 +56,14 @@ DATASETS: dict[str, DatasetSpec] = {s.name: s for s in (
                 "toward the next subgoal (30% of flights) and toward 4 other targets where the routes part, so "
                 "switching and the turn at a bifurcation must follow the goal image",
                 shard_instances=256, phantom_family=True,
-                gen_overrides=(("miss_switch", 0.3), ("relabel_next_goal", 0.3), ("relabel_other_targets", 4))),
+                gen_overrides=RELABEL_OVERRIDES),
     DatasetSpec("demos_phantoms_dense", "demonstrations", "phantoms_dense", "phantom",
                 PAPER_INSTANCES["phantom_manual"],
                 "ours, the reference agent's corpus: demos_phantoms_relabel's flights and relabels with 2048 "
                 "instances per tree (a batch of 16 flights yields ~3,000 states; 256-instance shards keep a tenth "
                 "of what they fly), so the simulator's time goes into kept states",
                 shard_instances=2048, phantom_family=True,
-                gen_overrides=(("miss_switch", 0.3), ("relabel_next_goal", 0.3), ("relabel_other_targets", 4))),
+                gen_overrides=RELABEL_OVERRIDES),
     DatasetSpec("demos_phantoms_branches", "demonstrations", "phantoms_branches", "phantom",
                 PAPER_INSTANCES["phantom_manual"],
                 "ours: branch-contrast pairs in the training phantoms (data_pipeline/branch_contrast.py): one frame "
