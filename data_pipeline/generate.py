@@ -170,18 +170,13 @@ def render_uint8(w: World, positions, rotations, params, keys, *, style: str, ch
   `keys` (N, 2) uint32 key data (sensor noise); `breath` (N,) airway scale about the carina (None: at rest);
   `scene_fx` = (flags, key data (N, 2), strengths (N, 3)) for the domain's scene artifacts.
   """
-  n = len(positions)
-  breath = np.ones(n, np.float32) if breath is None else np.asarray(breath, np.float32)
-  out = []
-  for start in range(0, n, chunk):
-    idx = np.arange(start, start + chunk) % n  # the last chunk wraps around; trimmed below
-    img, _ = render.render_frames(w.scene, positions[idx], rotations[idx], params,
-                                  jax.random.wrap_key_data(keys[idx]), breath[idx], w.carina, style=style)
-    if scene_fx is not None:
-      img = _domain_artifacts(img, jax.random.wrap_key_data(scene_fx[1][idx]), jnp.asarray(scene_fx[2][idx]),
-                              scene_fx[0])
-    out.append(np.asarray(render.to_uint8(img))[: min(chunk, n - start)])
-  return np.concatenate(out)
+  post = None
+  if scene_fx is not None:
+    flags, fx_keys, strengths = scene_fx
+    post = lambda img, idx: _domain_artifacts(img, jax.random.wrap_key_data(fx_keys[idx]),
+                                              jnp.asarray(strengths[idx]), flags)
+  return render.render_chunked(w.scene, positions, rotations, params, jax.random.wrap_key_data(np.asarray(keys)),
+                               breath, w.carina, chunk=chunk, style=style, post=post)
 
 
 def _goal_views(w: World, plan: planner.Plan, style: str, params, seed: int, chunk: int) -> np.ndarray:

@@ -163,18 +163,10 @@ def env_frame_shape(cfg: env_lib.EnvConfig) -> tuple[int, int, int]:
 def render_poses(env: env_lib.BronchoEnv, positions: np.ndarray, rotations: np.ndarray, seed: int,
             batch: int = 64) -> np.ndarray:
   """Real-style frames of poses, in fixed-size batches (one compile), keys folded from the seed."""
-  out = []
   base = jax.random.fold_in(jax.random.key(int(seed)), zlib.crc32(b"decision_frames") & 0x7FFFFFFF)
-  for s in range(0, len(positions), batch):
-    p, r = positions[s:s + batch], rotations[s:s + batch]
-    pad = batch - len(p)
-    if pad:
-      p, r = np.concatenate([p, np.repeat(p[-1:], pad, 0)]), np.concatenate([r, np.repeat(r[-1:], pad, 0)])
-    keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(s, s + batch))
-    img, _ = render.render_frames(env.scene, jnp.asarray(p, jnp.float32), jnp.asarray(r, jnp.float32),
-                                  env.appearance, keys, None, env.carina, cfg=env.cfg.render, style="real")
-    out.append(np.asarray(render.to_uint8(img))[:batch - pad])
-  return np.concatenate(out)
+  keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(len(positions)))
+  return render.render_chunked(env.scene, positions, rotations, env.appearance, keys, None, env.carina,
+                               chunk=batch, cfg=env.cfg.render, style="real")
 
 
 # ------------------------------------------------------------------------------------------ scoring

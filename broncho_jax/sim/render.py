@@ -17,6 +17,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from broncho_jax.sim import appearance as appearance_lib
 from broncho_jax.sim.camera import Camera, scaled_camera
@@ -186,3 +187,23 @@ def render_frames(scene: Scene, positions, rotations, params, keys, breath_scale
 
 def to_uint8(images) -> jax.Array:
   return jnp.round(jnp.clip(images, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+
+
+def render_chunked(scene: Scene, positions, rotations, params, keys, breath_scale=None, breath_center=None, *,
+                   chunk: int, cfg: RenderConfig = RenderConfig(), style: str = "real", post=None) -> np.ndarray:
+  """uint8 frames (N, H, W, 3) of N poses, rendered `chunk` at a time so every call has one shape (one
+  compile for any N). The last chunk wraps around to the first poses and is trimmed, so frame i always gets
+  keys[i] (N typed PRNG keys) whatever N is. `post(images, idx)` may transform each chunk's float images
+  (e.g. a domain's scene artifacts) before quantisation."""
+  positions, rotations = np.asarray(positions, np.float32), np.asarray(rotations, np.float32)
+  n = len(positions)
+  scale = np.ones(n, np.float32) if breath_scale is None else np.asarray(breath_scale, np.float32)
+  out = []
+  for start in range(0, n, chunk):
+    idx = np.arange(start, start + chunk) % n
+    img, _ = render_frames(scene, positions[idx], rotations[idx], params, keys[idx], scale[idx], breath_center,
+                           cfg=cfg, style=style)
+    if post is not None:
+      img = post(img, idx)
+    out.append(np.asarray(to_uint8(img))[: min(chunk, n - start)])
+  return np.concatenate(out)
