@@ -8,7 +8,9 @@ Variants (the argument before any comma): `paper` (ViNT-sized, the paper's recip
 `small` (CPU demos, B0 encoders), `cpu` (the same layout with the conv encoder: the reference agent's),
 `tiny` and `tiny_cpu` (tests). Further `key=value` pairs after commas set data_dir, scale, fusion, mask,
 corpus (phantom | phantoms | phantoms_recovery | phantoms_relabel | phantoms_branches | phantoms_dense, or
-several joined by `+`, each optionally `name@scale` when built at its own scale; weighted by scale), bench_scale, branches=1 (adds the branch-choice eval on benchmark_branches_heldout) and
+several joined by `+`, each optionally `name@scale` when built at its own scale; weighted by scale), bench_scale,
+branches=1 (adds the branch-choice eval on benchmark_branches_heldout, built at branches_scale, default
+bench_scale) and
 init_from (a run directory whose weights start this run, with a fresh optimizer and schedule), e.g.
 `experiments/reactive.py:small,data_dir=data,scale=0.5,fusion=late`. Everything else is overridden with
 `--config.section.key=value` (lists as JSON).
@@ -36,7 +38,7 @@ CORPORA = {"phantom": "demos_phantom", "phantoms": "demos_phantoms", "phantoms_r
 def parse_arg(arg: str | None) -> dict[str, str]:
   return configs.parse_config_arg(arg, {"data_dir": "data", "scale": "0.5", "fusion": "", "mask": "",
                                         "corpus": "phantom", "bench_scale": "", "branches": "",
-                                        "init_from": ""})
+                                        "branches_scale": "", "init_from": ""})
 
 
 def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
@@ -86,8 +88,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       "val": {"mixture": list(c.input.mixture), "split": "val", "batch_size": 64},
   })
   if a["branches"]:   # branch choice on the held-out phantom (build benchmark_branches_heldout first)
+    # Its own scale: 100 pairs (scale 0.1) give branch_choice +-0.04, 500 pairs (0.5) +-0.02.
     c.evals.branches_heldout = {"mixture": [{"name": "benchmark", "path": dataset_path(
-        "benchmark_branches_heldout", bench_scale, data_dir), "weight": 1.0}], "split": "all", "batch_size": 64,
+        "benchmark_branches_heldout", float(a["branches_scale"] or bench_scale), data_dir), "weight": 1.0}],
+        "split": "all", "batch_size": 64,
         "branch_choice": True}
 
   if variant == "paper":

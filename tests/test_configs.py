@@ -88,3 +88,16 @@ def test_project_paths_resolve_from_another_directory(tmp_path, monkeypatch):
   assert os.path.isfile(configs.project_path("launch", "slurm", "train.sbatch"))
   with pytest.raises(FileNotFoundError):
     configs.load_config("experiments/no_such_config.py")
+
+
+def test_reactive_corpus_mixture_and_branch_benchmark_scales():
+  """Corpus weights follow their `@scale`s; the branch-choice benchmark takes its own scale (more pairs for a
+  tighter figure) while the phantom benchmark keeps bench_scale."""
+  c = configs.load_config("experiments/reactive.py:cpu,data_dir=D,corpus=phantoms_dense@6+phantoms_branches@4,"
+                          "bench_scale=0.1,branches=1,branches_scale=0.5")
+  assert [(m["name"], m["weight"]) for m in c.input.mixture] == [("phantoms_dense", 6.0), ("phantoms_branches", 4.0)]
+  assert "phantoms_branches-scale4-seed0" in c.input.mixture[1]["path"]
+  assert "branches_heldout-scale0p5-seed0" in c.evals.branches_heldout.mixture[0]["path"]
+  assert "phantom_heldout-scale0p1-seed0" in c.evals.phantom_heldout.mixture[0]["path"]
+  plain = configs.load_config("experiments/reactive.py:cpu,data_dir=D,bench_scale=0.1,branches=1")
+  assert "branches_heldout-scale0p1-seed0" in plain.evals.branches_heldout.mixture[0]["path"]
