@@ -33,12 +33,14 @@ class ConvEncoder(nnx.Module):
   """`features(x (N, H, W, C)) -> (N, out_channels)`: len(channels) conv stages, each 3x3 with its stride.
 
   `hw` is the frame size the flattened feature width is computed for (the control frame by default); other
-  sizes are refused by the projection that follows, with the shapes in the error.
+  sizes are refused by the projection that follows, with the shapes in the error. `conv` is how the convs
+  are computed (`efficientnet.resolve_full_conv`: "auto" is im2col on CPU, XLA's conv elsewhere); it changes
+  no parameter and no value beyond float round-off.
   """
 
   def __init__(self, in_channels: int, channels: tuple[int, ...], strides: tuple[int, ...], *,
                pool: str = "flatten", hw: tuple[int, int] = FRAME_HW, bn_momentum: float = 0.99,
-               bn_eps: float = 1e-3, rngs: nnx.Rngs):
+               bn_eps: float = 1e-3, conv: str = "auto", rngs: nnx.Rngs):
     if len(channels) != len(strides) or not channels:
       raise ValueError(f"cnn_channels {channels} and cnn_strides {strides} must be non-empty and of equal length")
     if pool not in ("flatten", "mean"):
@@ -47,7 +49,8 @@ class ConvEncoder(nnx.Module):
     cin, (h, w) = in_channels, hw
     layers = []
     for c, s in zip(channels, strides):
-      layers.append(ConvBN(cin, c, "full", 3, s, bn_momentum=bn_momentum, bn_eps=bn_eps, rngs=rngs))
+      layers.append(ConvBN(cin, c, "full", 3, s, bn_momentum=bn_momentum, bn_eps=bn_eps, full_conv=conv,
+                           rngs=rngs))
       cin, h, w = c, _out_size(h, s), _out_size(w, s)
     self.layers = nnx.List(layers)
     self.map_hw = (h, w)

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from broncho_jax.models.layers import BatchNorm, Dense, compute_dtype, init_normal, like, matmul
+from broncho_jax.models.layers import BatchNorm, Dense, compute_dtype, conv_im2col, init_normal, like, matmul
 from broncho_jax.configs.model_configs import EfficientNetConfig  # noqa: F401  (re-exported: configs live apart from flax)
 
 # The B0 stage table: (repeats, kernel, stride, expand ratio, in channels, out channels); SE ratio 0.25 everywhere.
@@ -185,6 +185,20 @@ def resolve_depthwise(depthwise: str) -> str:
   return depthwise
 
 
+FULL_CONV = ("lax", "im2col", "auto")
+
+
+def resolve_full_conv(full_conv: str) -> str:
+  """The formulation of a full kxk conv: "auto" is "im2col" (patches and one dot, layers.conv_im2col) on CPU,
+  where XLA's conv is slow at few channels, and "lax" (XLA's convolution) on GPU/TPU, whose conv kernels
+  need no k*k copy of the activation. B0's stem keeps "lax" (the `small` baseline runs as it was measured)."""
+  if full_conv not in FULL_CONV:
+    raise ValueError(f"full_conv must be one of {FULL_CONV}, got {full_conv!r}")
+  if full_conv == "auto":
+    return "im2col" if _backend() == "cpu" else "lax"
+  return full_conv
+
+
 def swish(x: jax.Array) -> jax.Array:
   return x * jax.nn.sigmoid(x)
 
@@ -199,9 +213,10 @@ class ConvBN(nnx.Module):
 
   def __init__(self, cin: int, cout: int, kind: str, kernel: int = 1, stride: int = 1, *,
                bn_momentum: float, bn_eps: float, nominal_hw: tuple[int, int] | None = None,
-               pad_rule: str = "same", depthwise: str = "shift", rngs: nnx.Rngs):
+               pad_rule: str = "same", depthwise: str = "shift", full_conv: str = "lax", rngs: nnx.Rngs):
     self.kind, self.k, self.stride, self.pad_rule = kind, kernel, stride, pad_rule
     self.depthwise = resolve_depthwise(depthwise)   # fixed at build time: the graph never asks the backend again
+    self.full_conv = resolve_full_conv(full_conv)   # static, like depthwise: the parameters are the same
     self.nominal_hw = None if nominal_hw is None else tuple(int(v) for v in nominal_hw)
     # He-normal with fan-out, as the TF EfficientNet initialises its convs (the torch library leaves torch's default).
     if kind == "full":
@@ -235,6 +250,8 @@ class ConvBN(nnx.Module):
     elif self.kind == "depthwise":
       conv = depthwise_conv_shift if self.depthwise == "shift" else depthwise_conv_grouped
       y = conv(x, w, self.stride, self.pads(x.shape[1:3]))
+    elif self.full_conv == "im2col":
+      y = conv_im2col(x, w, self.stride, self.pads(x.shape[1:3]))
     else:
       y = jax.lax.conv_general_dilated(x, w, (self.stride, self.stride), self.pads(x.shape[1:3]),
                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))

@@ -102,6 +102,24 @@ def matmul(x: jax.Array, w: jax.Array, transposed: bool = False, scale: jax.Arra
   return jax.lax.dot_general(x.astype(w.dtype), w, dims, preferred_element_type=jnp.float32)
 
 
+def conv_im2col(x: jax.Array, kernel: jax.Array, stride: int,
+                pads: tuple[tuple[int, int], tuple[int, int]]) -> jax.Array:
+  """A full kxk convolution (x NHWC, kernel HWIO) as patch extraction and one dot: the k*k strided windows of
+  the padded input side by side on the channel axis ((i, j, c) order, the kernel's reshaped to (k*k*cin, cout)).
+
+  Why: XLA:CPU's convolution is slow at few channels (3-96 here: the `cpu` variant's encoder); a dot of
+  (N*ho*wo, k*k*cin) by (k*k*cin, cout) goes to the fast matmul path, and autodiff of slices and a concat is
+  pads and adds. Equal to lax.conv_general_dilated (values and gradients: tests/models/test_conv_encoder.py).
+  """
+  kh, kw, cin, cout = kernel.shape
+  xp = jnp.pad(x, ((0, 0), tuple(pads[0]), tuple(pads[1]), (0, 0)))
+  n, h, w, _ = xp.shape
+  ho, wo = (h - kh) // stride + 1, (w - kw) // stride + 1
+  cols = [jax.lax.slice(xp, (0, i, j, 0), (n, i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, cin),
+                        (1, stride, stride, 1)) for i in range(kh) for j in range(kw)]
+  return matmul(jnp.concatenate(cols, axis=-1), kernel.reshape(kh * kw * cin, cout))
+
+
 def quantize_int8(w: jax.Array, transposed: bool) -> tuple[jax.Array, jax.Array]:
   """Symmetric per-output-channel int8 kernel and its float32 scales (for `matmul`)."""
   w = jnp.asarray(w, jnp.float32)

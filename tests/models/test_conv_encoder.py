@@ -73,3 +73,56 @@ def test_cpu_variant_stream_step_equals_full_forward_with_batchnorm_folded():
     prev = frames[t]
     seen.append(logits)
   assert_input_dependent(seen, atol=1e-4)
+
+
+@pytest.mark.parametrize("stride,hw,cin", [(1, (7, 9), 3), (2, (9, 12), 5), (4, (17, 22), 6)])
+def test_im2col_conv_equals_lax_conv_values_and_gradients(stride, hw, cin):
+  from broncho_jax.models.efficientnet import same_pads
+  from broncho_jax.models.layers import conv_im2col
+  x = _images(0, (2,) + hw + (cin,)) - 0.5
+  k = jax.random.normal(jax.random.key(1), (3, 3, cin, 4))
+  pads = (same_pads(hw[0], 3, stride), same_pads(hw[1], 3, stride))
+  lax_conv = lambda x, k: jax.lax.conv_general_dilated(x, k, (stride, stride), pads,
+                                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+  im2col = lambda x, k: conv_im2col(x, k, stride, pads)
+  dy = jax.random.normal(jax.random.key(2), lax_conv(x, k).shape)   # a random cotangent: every output counts
+  (y_ref, g_ref), (y, g) = (jax.value_and_grad(lambda x, k: jnp.sum(c(x, k) * dy), argnums=(0, 1))(x, k)
+                            for c in (lax_conv, im2col))
+  np.testing.assert_allclose(im2col(x, k), lax_conv(x, k), rtol=1e-5, atol=1e-5)
+  for a, b in zip(g, g_ref):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_im2col_encoder_has_the_lax_encoders_parameters_and_outputs_in_training():
+  cfg = reactive_config("cpu")
+  encs = {c: ConvEncoder(6, cfg.cnn_channels, cfg.cnn_strides, conv=c, rngs=nnx.Rngs(0)) for c in ("lax", "im2col")}
+  trees = {c: nnx.state(e) for c, e in encs.items()}
+  # Same paths, shapes and initial values: a run directory or bundle written by either loads into the other.
+  assert jax.tree.structure(trees["lax"]) == jax.tree.structure(trees["im2col"])
+  for a, b in zip(jax.tree.leaves(trees["lax"]), jax.tree.leaves(trees["im2col"])):
+    np.testing.assert_array_equal(a, b)
+  x = _images(3, (4, H, W, 6))
+
+  def loss_and_grads(enc):
+    graphdef, params, rest = nnx.split(enc, nnx.Param, ...)
+    def loss(p):
+      model = nnx.merge(graphdef, p, jax.tree.map(lambda v: v, rest))   # BN stats update in this trace
+      return jnp.sum(jnp.sin(model.features(x)))   # BatchNorm in training mode: batch statistics
+    return jax.value_and_grad(loss)(params)
+
+  (l_ref, g_ref), (l, g) = loss_and_grads(encs["lax"]), loss_and_grads(encs["im2col"])
+  np.testing.assert_allclose(l, l_ref, rtol=1e-4)
+  for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_ref)):
+    np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4 * float(jnp.abs(b).max()))
+
+
+@pytest.mark.parametrize("backend,expected", [("cpu", "im2col"), ("gpu", "lax"), ("tpu", "lax")])
+def test_cnn_encoder_picks_im2col_on_cpu_only_and_b0_stem_keeps_xla_conv(monkeypatch, backend, expected):
+  from broncho_jax.models import efficientnet as E
+  monkeypatch.setattr(E, "_backend", lambda: backend)
+  enc = ConvEncoder(3, (4,), (2,), hw=(9, 12), rngs=nnx.Rngs(0))
+  assert enc.layers[0].full_conv == expected
+  stem = E.ConvBN(3, 4, "full", 3, 2, bn_momentum=0.99, bn_eps=1e-3, rngs=nnx.Rngs(0))   # as B0 builds it
+  assert stem.full_conv == "lax"
+  with pytest.raises(ValueError, match="full_conv"):
+    E.resolve_full_conv("winograd")
