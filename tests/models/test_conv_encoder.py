@@ -86,10 +86,9 @@ def test_im2col_conv_equals_lax_conv_values_and_gradients(stride, hw, cin):
                                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
   im2col = lambda x, k: conv_im2col(x, k, stride, pads)
   dy = jax.random.normal(jax.random.key(2), lax_conv(x, k).shape)   # a random cotangent: every output counts
-  (y_ref, g_ref), (y, g) = (jax.value_and_grad(lambda x, k: jnp.sum(c(x, k) * dy), argnums=(0, 1))(x, k)
-                            for c in (lax_conv, im2col))
+  grads = lambda conv: jax.grad(lambda x, k: jnp.sum(conv(x, k) * dy), argnums=(0, 1))(x, k)
   np.testing.assert_allclose(im2col(x, k), lax_conv(x, k), rtol=1e-5, atol=1e-5)
-  for a, b in zip(g, g_ref):
+  for a, b in zip(grads(im2col), grads(lax_conv)):   # (dx, dk)
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
