@@ -46,6 +46,9 @@ def get_config(arg=None):
   c.rank = 2              # the expert's label sits 2nd on an erroneous cycle: inside preop's top-3
   c.seeds = [0]
   c.max_steps = int(v["max_steps"])
+  # XLA's persistent compilation cache (eval/curve.py): a rerun skips the compiles. "" turns it off (tiny, the
+  # test's, leaves no files behind).
+  c.compilation_cache = "" if variant == "tiny" else "~/.cache/broncho-jax/xla"
   # Per-method HierarchicalController options (e.g. {"ours": {"oversight": False}} for an ablation).
   c.options = ml_collections.ConfigDict({"paper": {}, "ours": {}})
   # No world model is trained by default: the critic is off unless a DiT run is named here.

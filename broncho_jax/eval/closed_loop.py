@@ -12,10 +12,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from broncho_jax.actions import NUM_ACTIONS
-from broncho_jax.sim import env as env_lib, planner
+from broncho_jax.sim import env as env_lib, planner, scene as scene_lib
 from broncho_jax.sim.tree import AirwayTree
 
 # policy(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8, active (B,) bool) -> actions (B,) int, or
@@ -80,6 +82,7 @@ def run_trials(tree: AirwayTree, targets: list[str], policy: Policy, *, history:
     obs, info = env.step(actions, hold)
     counts += active & ~hold
     hist = np.concatenate([hist[:, 1:], obs["image"][:, None]], axis=1)
+    branches = _containing_all(env, obs["position"])   # one call for every scope, not one per scope
     for i in range(b):
       if not active[i]:
         continue
@@ -88,7 +91,7 @@ def run_trials(tree: AirwayTree, targets: list[str], policy: Policy, *, history:
       if keep_frames:
         frames[i].append(obs["image"][i])
       pos = np.asarray(obs["position"][i], np.float64)
-      branch = _containing(env, pos)
+      branch = int(branches[i])
       gen = planner.route_generation(tree, routes[i], branch)
       if gen is not None:
         max_gen[i] = max(max_gen[i], gen)
@@ -111,9 +114,13 @@ def run_trials(tree: AirwayTree, targets: list[str], policy: Policy, *, history:
   return results
 
 
-def _containing(env, pos) -> int:
-  from broncho_jax.sim.scene import containing_segment
-  return min(int(containing_segment(env.single.scene, pos)), len(env.single.tree) - 1)
+_containing_jit = jax.jit(jax.vmap(scene_lib.containing_segment, in_axes=(None, 0)))
+
+
+def _containing_all(env, positions) -> np.ndarray:
+  """The branch each scope's tip is in, (B,) int (sim/scene.py `containing_segment`)."""
+  out = np.asarray(_containing_jit(env.single.scene, jnp.asarray(positions, jnp.float32)))
+  return np.minimum(out, len(env.single.tree) - 1)
 
 
 def summarize(results: list[TrialResult]) -> dict:

@@ -21,59 +21,78 @@ remaining actions in a seeded random order. On a clean cycle the label is top-1 
 rest. Draws come from one numpy generator per scope seeded by (seed, crc32 of the kind, row): two runs with the
 same seed emit the same logits.
 
-`ExpertProbe` is the shared per-cycle expert decision (cached by step, so the controller's decision log and the
-agent read one oracle call and the oracle's path-progress memory advances once per cycle).
+`ExpertProbe` is the shared per-cycle expert decision: the oracle the harness flies (sim/oracle.py, as
+eval/policies.py `_OraclePolicy` calls it), for every scope in one vmapped call, cached by step, so the
+controller's decision log and the agent read one oracle call and each scope's path-progress memory advances
+once per cycle.
 """
 from __future__ import annotations
 
+import functools
 import zlib
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from broncho_jax import actions as A
-from broncho_jax.eval import policies
+from broncho_jax.sim import oracle as oracle_lib
 
 ERROR_KINDS = ("none", "random", "mirrored", "premature_switch", "late_switch", "stuck_forward")
 
 
+@functools.partial(jax.jit, static_argnums=(5,))
+def _expert_all(paths, carries, positions, rotations, subgoal_s, ocfg, scene):
+  """The expert's decision for every scope in one call (one dispatch per cycle instead of one per scope)."""
+  return jax.vmap(oracle_lib.expert_decision, in_axes=(0, 0, 0, 0, 0, None, None))(
+      paths, carries, positions, rotations, subgoal_s, ocfg, scene)
+
+
 class ExpertProbe:
-  """The expert's decision (label, acceptable set) for every scope at the current step, computed once."""
+  """The expert's decision (label, acceptable set) for every scope at the current step, computed once, for all
+  scopes together (the oracle's path-progress memory of each scope advances once per cycle)."""
 
   def bind(self, env) -> None:
     self.env = env
-    self.oracle = policies.oracle_policy()
-    self.oracle.bind(env)
-    self._cache: dict[int, tuple[int, np.ndarray]] = {}
-    self._step = -1
+    plans = env.plans
+    self.paths = jax.tree.map(lambda *xs: jnp.stack(xs), *[p.path for p in plans])
+    self.carries = jax.vmap(oracle_lib.initial_carry)(self.paths, jnp.asarray(env.states.position))
+    self.progress = np.asarray(self.carries.progress)
+    self._subgoal_s = [np.asarray(p.subgoal_s, np.float32) for p in plans]
+    self._step, self._labels, self._acceptable = -1, None, None
     # Arc lengths where the planned route passes from one branch into the next: the bifurcations.
     self.splits = []
-    for p in env.plans:
+    for p in plans:
       branch, s, n = np.asarray(p.path.branch), np.asarray(p.path.s), int(p.path.count)
       self.splits.append(s[1:n][branch[1:n] != branch[: n - 1]])
+
+  def _decide_all(self) -> None:
+    sub = np.asarray(self.env.subgoal)
+    sub_s = jnp.asarray([s[min(int(j), len(s) - 1)] for s, j in zip(self._subgoal_s, sub)], jnp.float32)
+    dec, self.carries = _expert_all(self.paths, self.carries, self.env.states.position, self.env.states.rotation,
+                                    sub_s, self.env.cfg.oracle, self.env.single.scene)
+    self._labels, self._acceptable = np.asarray(dec.action), np.asarray(dec.acceptable, bool)
+    self.progress = np.asarray(self.carries.progress)
+    self._step = self.env.t
 
   def decision(self, i: int) -> tuple[int, np.ndarray]:
     """(label, acceptable (7,) bool) of scope i toward its active subgoal at this step."""
     if self.env.t != self._step:
-      self._cache, self._step = {}, self.env.t
-    if i not in self._cache:
-      dec = self.oracle.decision(i)
-      self._cache[i] = (int(dec.action), np.asarray(dec.acceptable, bool))
-    return self._cache[i]
+      self._decide_all()
+    return int(self._labels[i]), self._acceptable[i]
 
   def toward(self, i: int, subgoal: int) -> int:
     """The expert's label toward another subgoal of scope i's plan from its pose now (memory not advanced)."""
     from broncho_jax.sim import env as env_lib
     plan = self.env.plans[i]
     j = min(int(subgoal), plan.num_subgoals - 1)
-    dec, _ = env_lib._expert_jit(plan.path, self.oracle.carries[i], self.env.states.position[i],
-                                 self.env.states.rotation[i], jnp.float32(plan.subgoal_s[j]), self.env.cfg.oracle,
-                                 self.env.single.scene)
+    carry = jax.tree.map(lambda x: x[i], self.carries)
+    dec, _ = env_lib._expert_jit(plan.path, carry, self.env.states.position[i], self.env.states.rotation[i],
+                                 jnp.float32(plan.subgoal_s[j]), self.env.cfg.oracle, self.env.single.scene)
     return int(dec.action)
 
   def near_split(self, i: int, within_mm: float) -> bool:
-    progress = int(np.asarray(self.oracle.carries[i].progress))
-    s_tip = float(np.asarray(self.env.plans[i].path.s)[progress])
+    s_tip = float(np.asarray(self.env.plans[i].path.s)[int(self.progress[i])])
     return bool(self.splits[i].size) and float(np.min(np.abs(self.splits[i] - s_tip))) <= within_mm
 
 

@@ -67,12 +67,23 @@ def _write_rows(workdir: str, cells: dict) -> list[dict]:
   return rows
 
 
+def _compilation_cache(path: str) -> None:
+  """XLA's persistent compilation cache at `path` ("" = off). Why: on the shared 2-core CPU the curve's compiles
+  (the renderer at three batch shapes, the planning flight's scan, the vmapped oracle) cost minutes before the
+  first cycle is flown; a rerun with the same shapes loads them instead."""
+  if path:
+    import jax
+    jax.config.update("jax_compilation_cache_dir", os.path.expanduser(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def run_curve(config, workdir: str, critic=None) -> dict:
   from broncho_jax.eval import experiment   # local: experiment dispatches to this module
   os.makedirs(workdir, exist_ok=True)
   with open(os.path.join(workdir, "config.json"), "w") as f:
     f.write(config.to_json_best_effort(indent=2))
   world, t0 = config.world, time.time()
+  _compilation_cache(config.get("compilation_cache", ""))
   methods = list(config.get("methods", METHODS))
   cells: dict[tuple, dict] = {}
   for tree_seed in world.tree_seeds:

@@ -84,7 +84,7 @@ def test_near_split_matches_the_routes_branch_changes(small_tree):
   branch, s = np.asarray(path.branch)[: int(path.count)], np.asarray(path.s)[: int(path.count)]
   changes = [s[k] for k in range(1, len(s)) if branch[k] != branch[k - 1]]
   assert np.allclose(probe.splits[0], changes) and len(changes) == len(env.plans[0].route) - 1
-  assert not probe.near_split(0, 6.0) or min(abs(c - s[int(probe.oracle.carries[0].progress)]) for c in changes) <= 6
+  assert not probe.near_split(0, 6.0) or min(abs(c - s[int(probe.carries.progress[0])]) for c in changes) <= 6
 
 
 @pytest.mark.parametrize("kind,top1", [("premature_switch", S), ("stuck_forward", F)])
