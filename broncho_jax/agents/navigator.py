@@ -3,9 +3,12 @@
 The paper's preop guidance holds one prior per sparse keyframe and looks it up by the agent's own subgoal
 counter: a late or early switch makes the prior stale or ahead of the scope, and nothing can correct the
 counter. Here the strategic side keeps a topological map of the planned route, as ViNT's navigate.py does:
-one node per step of the planning flight (its virtual view and the expert's action there), and every cycle it
-relocalises the live frame among the nodes within [k - back, k + ahead] of its last node k, nearest by
-normalised correlation (metrics/correlation.py). From that node:
+one node per step of the planning flight, and every cycle it relocalises the live frame among the nodes within
+[k - back, k + ahead] of its last node k, nearest by normalised correlation (metrics/correlation.py). Each
+node holds several virtual views (eval/route_map.py): the flight's own pose and that pose after one or two
+bends each way (`off_route`), each with the planned action from that pose (the planner's path-following rule
+on the preoperative centreline). The match gives the node k and the view v; the prior is view v's action, so
+a scope that has turned off the planned line gets the turn back, which no on-line node holds. From there:
 
   veto      the reactive agent's top-1 is switch while the scope is still more than `veto_margin` nodes short
             of the active subgoal's node: the switch is premature; the dense prior (if in the reactive top-K)
@@ -56,12 +59,16 @@ from broncho_jax.actions import NUM_ACTIONS, Action
 from broncho_jax.agents.consensus import Decision
 from broncho_jax.metrics.correlation import ncc_features
 
-SWITCH, LEFT, RIGHT = int(Action.SWITCH), int(Action.LEFT), int(Action.RIGHT)
+SWITCH, LEFT, RIGHT, UP, DOWN = (int(Action.SWITCH), int(Action.LEFT), int(Action.RIGHT), int(Action.UP),
+                                 int(Action.DOWN))
+# The off-route views of every node (eval/route_map.py): one and two bends each way off the planned line.
+OFF_ROUTE = ((LEFT,), (RIGHT,), (UP,), (DOWN,), (LEFT, LEFT), (RIGHT, RIGHT), (UP, UP), (DOWN, DOWN))
 
 
 @dataclasses.dataclass(frozen=True)
 class NavigatorConfig:
   dense_prior: bool = True
+  off_route: tuple = OFF_ROUTE    # bend sequences whose views each node also holds; () = the flight's only
   oversight: bool = True          # veto and resync together
   topk: int = 3                   # the paper's preop top-3
   back: int = 4                   # nodes searched behind / ahead of the last one: the scope moves about one
@@ -90,20 +97,26 @@ def lumen_x(frames: np.ndarray, quantile: float = 0.1) -> np.ndarray:
 
 
 class TopologicalLocaliser:
-  """The nearest node of a route's node views to a live frame, searched around the last node."""
+  """The nearest view of a route's nodes to a live frame, searched around the last node. `node_views` is
+  (N, H, W, 3) (one view per node) or (N, V, H, W, 3) (V views per node: on the route, then off it); the match
+  sets the node `k` and the view `v`."""
 
   def __init__(self, node_views: np.ndarray, back: int = 4, ahead: int = 6):
-    self.features = ncc_features(node_views)
+    views = np.asarray(node_views)
+    views = views[:, None] if views.ndim == 4 else views
+    n, v = views.shape[:2]
+    self.features = ncc_features(views.reshape((n * v,) + views.shape[2:])).reshape(n, v, -1)
     self.back, self.ahead = int(back), int(ahead)
-    self.k = 0
+    self.k, self.v = 0, 0
 
   def reset(self, k: int = 0) -> None:
-    self.k = int(k)
+    self.k, self.v = int(k), 0
 
   def localise(self, frame: np.ndarray) -> tuple[int, float]:
     lo, hi = max(0, self.k - self.back), min(len(self.features), self.k + self.ahead + 1)
-    sims = self.features[lo:hi] @ ncc_features(frame)[0]
-    self.k = lo + int(np.argmax(sims))
+    sims = self.features[lo:hi] @ ncc_features(frame)[0]            # (window, V)
+    k, v = np.unravel_index(int(np.argmax(sims)), sims.shape)
+    self.k, self.v = lo + int(k), int(v)
     return self.k, float(sims.max())
 
 
@@ -111,10 +124,15 @@ class DenseNavigator:
   """One scope's dense priors and switch oversight (module docstring)."""
 
   def __init__(self, node_views: np.ndarray, node_actions, subgoal_nodes, cfg: NavigatorConfig = NavigatorConfig()):
+    """node_views (N, H, W, 3) with node_actions (N,), or (N, V, H, W, 3) with (N, V): the planned action from
+    each view's pose (eval/route_map.py); view 0 is the planning flight's own."""
+    node_views = np.asarray(node_views)
     self.node_actions = np.asarray(node_actions, np.int64)
+    if node_views.ndim == 4:
+      node_views, self.node_actions = node_views[:, None], self.node_actions.reshape(-1, 1)
     self.subgoal_nodes = np.asarray(subgoal_nodes, np.int64)
-    if len(node_views) != len(self.node_actions) or not len(self.subgoal_nodes):
-      raise ValueError(f"{len(node_views)} node views for {len(self.node_actions)} node actions, "
+    if node_views.shape[:2] != self.node_actions.shape or not len(self.subgoal_nodes):
+      raise ValueError(f"node views {node_views.shape[:2]} for node actions {self.node_actions.shape}, "
                        f"{len(self.subgoal_nodes)} subgoal nodes")
     if self.node_actions.min() < 0 or self.node_actions.max() >= NUM_ACTIONS:
       raise ValueError(f"node actions must be in 0..{NUM_ACTIONS - 1}")
@@ -122,9 +140,10 @@ class DenseNavigator:
       raise ValueError(f"topk must be in 1..{NUM_ACTIONS}, got {cfg.topk}")
     self.cfg = cfg
     self.localiser = TopologicalLocaliser(node_views, cfg.back, cfg.ahead)
-    self.node_x = lumen_x(node_views, cfg.servo_quantile) if cfg.servo else None
+    self.node_x = lumen_x(node_views[:, 0], cfg.servo_quantile) if cfg.servo else None
     # Net right-minus-left turns of the planning flight before each node (index N: the whole flight).
-    side = (self.node_actions == RIGHT).astype(int) - (self.node_actions == LEFT).astype(int)
+    on = self.node_actions[:, 0]
+    side = (on == RIGHT).astype(int) - (on == LEFT).astype(int)
     self.plan_turns = np.concatenate([[0], np.cumsum(side)])
     self.turns = 0
 
@@ -136,11 +155,11 @@ class DenseNavigator:
     """The action executed this cycle (by whichever component), for the heading's dead reckoning."""
     self.turns += int(action == RIGHT) - int(action == LEFT) if action is not None else 0
 
-  def prior(self, k: int) -> int:
-    """The expert's motion at node k of the planning flight; its last node (the final switch) has none, so the
-    one before it is used."""
-    a = int(self.node_actions[k])
-    return a if a != SWITCH or k == 0 else self.prior(k - 1)
+  def prior(self, k: int, v: int = 0) -> int:
+    """The planned motion from view v of node k; a switch there (a subgoal's node, the final one) is no motion,
+    so the node before it is used."""
+    a = int(self.node_actions[k, v])
+    return a if a != SWITCH or k == 0 else self.prior(k - 1, v)
 
   def decide(self, ranked, frame: np.ndarray, subgoal_index: int) -> tuple[Decision | None, dict]:
     ranked = [int(a) for a in ranked]
@@ -148,8 +167,9 @@ class DenseNavigator:
     k, sim = self.localiser.localise(frame)
     j = int(subgoal_index)
     goal_node, last = int(self.subgoal_nodes[j]), j >= len(self.subgoal_nodes) - 1
-    prior = self.prior(k)
-    info = {"node": k, "similarity": sim, "subgoal_node": goal_node, "prior": prior}
+    v = self.localiser.v
+    prior = self.prior(k, v)
+    info = {"node": k, "view": v, "similarity": sim, "subgoal_node": goal_node, "prior": prior}
     if cfg.servo and (prior in (LEFT, RIGHT) or top1 in (LEFT, RIGHT)):
       ahead = min(k + cfg.servo_lookahead, len(self.node_x) - 1)
       dx = float(lumen_x(frame, cfg.servo_quantile)[0] - self.node_x[ahead])

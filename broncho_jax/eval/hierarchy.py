@@ -26,18 +26,22 @@ from __future__ import annotations
 
 import collections
 import time
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import numpy as np
 
 from broncho_jax import actions as A
-from broncho_jax.agents import consensus as consensus_lib, llm as llm_lib, navigator as nav_lib, preop as preop_lib
+from broncho_jax.agents import consensus as consensus_lib
+from broncho_jax.agents import llm as llm_lib
+from broncho_jax.agents import navigator as nav_lib
+from broncho_jax.agents import preop as preop_lib
 from broncho_jax.agents import providers
 from broncho_jax.agents.strategic import CycleContext, StrategicAgent
+from broncho_jax.eval import route_map
 from broncho_jax.eval.controllable import ExpertProbe
-from broncho_jax.sim import env as env_lib, planner, render
-from broncho_jax.sim.appearance import virtual_appearance
+from broncho_jax.sim import env as env_lib
+from broncho_jax.sim import planner
 from broncho_jax.sim.camera import scaled_camera
 
 # logits_fn(obs (B, P+1, H, W, 3) uint8, goal (B, H, W, 3) uint8) -> (B, 7) logits
@@ -45,8 +49,6 @@ LogitsFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 HIERARCHIES = ("paper", "ours")
-NODE_BUCKET = 32    # node views render in batches of a multiple of this: one compile for every plan length
-_ROUTES: dict[int, tuple] = {}   # id(plan) -> (plan, route): plans are cached by their env, so are their maps
 
 
 class _AcceptAll(consensus_lib.Consensus):
@@ -56,32 +58,12 @@ class _AcceptAll(consensus_lib.Consensus):
     super().__init__(preop_topk=7, llm_topk=7, critic=critic, rank_all=rank_all)
 
 
-def dense_route(env: env_lib.BatchedEnv, plan: planner.Plan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-  """(node views (N, H, W, 3) uint8, node actions (N,), subgoal nodes (J,)) of a plan's planning flight: the
-  virtual view and the expert's action at every planned step, and which step each subgoal keyframe is."""
-  if id(plan) in _ROUTES and _ROUTES[id(plan)][0] is plan:
-    return _ROUTES[id(plan)][1]
-  scene, cfg = env.single.scene, env.cfg
-  pos, rot, acts = planner.planning_flight(scene, plan, cfg.scope, cfg.oracle, cfg.plan.max_flight_steps)
-  n, pad = len(pos), -len(pos) % NODE_BUCKET
-  ppos, prot = np.concatenate([pos, np.repeat(pos[-1:], pad, 0)]), np.concatenate([rot, np.repeat(rot[-1:], pad, 0)])
-  keys = jax.random.split(jax.random.key(0), len(ppos))   # the virtual style draws no noise
-  views, _ = render.render_frames(scene, ppos, prot, virtual_appearance(), keys, cfg=cfg.render, style="virtual")
-  views = np.asarray(render.to_uint8(views))[:n]
-  # Subgoals are poses of this same flight (make_plan), so each matches one node exactly.
-  dist = (np.linalg.norm(pos[None] - plan.subgoal_positions[:, None], axis=-1)
-          + np.linalg.norm((rot[None] - plan.subgoal_rotations[:, None]).reshape(plan.num_subgoals, n, 9), axis=-1))
-  route = (views, acts, np.argmin(dist, axis=1))
-  _ROUTES[id(plan)] = (plan, route)
-  return route
-
-
 def summarize_components(log: list[dict]) -> dict[str, dict]:
   """Per component: proposed (cycles it put an action forward), accepted (cycles its action was executed),
   rejected (proposed, not executed), acceptable_when_accepted (share of its executed actions inside the
   expert's acceptable set). A source "X_rejected" is component X's rejection; "hold" moves nothing."""
   out: dict[str, dict] = {}
-  blank = lambda: {"proposed": 0, "accepted": 0, "rejected": 0, "_ok": 0, "_judged": 0}  # noqa: E731
+  blank = lambda: {"proposed": 0, "accepted": 0, "rejected": 0, "_ok": 0, "_judged": 0}
   for e in log:
     for comp in e["proposals"]:
       out.setdefault(comp, blank())["proposed"] += 1
@@ -129,8 +111,10 @@ class HierarchicalController:
     if hierarchy not in HIERARCHIES:
       raise ValueError(f"unknown hierarchy {hierarchy!r}; use one of {HIERARCHIES}")
     self.hierarchy, self.ours = hierarchy, hierarchy == "ours"
-    self.nav_cfg = nav_lib.NavigatorConfig(dense_prior=dense_prior, oversight=oversight, topk=preop_topk,
-                                           **(navigator or {}))
+    nav_kw = {**(navigator or {})}
+    if "off_route" in nav_kw:   # a config's lists: hashable tuples (the route maps are cached by them)
+      nav_kw["off_route"] = tuple(tuple(int(a) for a in seq) for seq in nav_kw["off_route"])
+    self.nav_cfg = nav_lib.NavigatorConfig(dense_prior=dense_prior, oversight=oversight, topk=preop_topk, **nav_kw)
     self.rank_all = self.ours and critic_all
     self.logits_fn, self.critic = logits_fn, critic
     self.use_preop, self.use_llm, self.use_consensus = preop, llm, consensus
@@ -159,7 +143,8 @@ class HierarchicalController:
               if self.use_consensus else _AcceptAll(critic=self.critic, rank_all=self.rank_all))
       nav = None
       if self.ours and (self.nav_cfg.dense_prior or self.nav_cfg.oversight):
-        nav = nav_lib.DenseNavigator(*dense_route(env, plan), cfg=self.nav_cfg)
+        route = route_map.dense_route(env, plan, self.nav_cfg.off_route)
+        nav = nav_lib.DenseNavigator(*route, cfg=self.nav_cfg)
       self.navigators.append(nav)
       # Ours' dense priors replace the sparse per-keyframe ones (the trigger-driven vote over them).
       sparse_preop = self.use_preop and not (self.ours and self.nav_cfg.dense_prior)
@@ -210,8 +195,15 @@ class HierarchicalController:
       t1 = time.perf_counter()
       ranked = consensus_lib.topk_from_logits(logits[i])
       d, props = None, {}
-      if self.navigators[i] is not None:
-        d, props = self.navigators[i].decide(ranked, hist[i, -1], j)
+      nav, monitor = self.navigators[i], self.agents[i].monitor
+      if nav is not None and self.agents[i].preop is None and monitor.check() == preop_lib.STAGNATION:
+        # The paper's stagnation rule (8 bends without a translation: query, then enforce a forward) sits behind
+        # the sparse priors' query, which the dense priors replace: without this it never fired, and a bend the
+        # articulation limit refused repeated for ever (LB3, mirrored 1.0: the prior Up 54 cycles in a row, the
+        # view and the matched node unchanged). It keeps its precedence; the paper's agent enforces the forward.
+        monitor.queried(preop_lib.STAGNATION)
+      if nav is not None and not monitor.forward_enforced:
+        d, props = nav.decide(ranked, hist[i, -1], j)
       if d is not None:       # ours decided: the paper's trigger monitor still sees what was executed
         self.agents[i].monitor.record(d.action)
         props = {"reactive": ranked[0], **props}

@@ -95,6 +95,24 @@ def test_the_final_nodes_switch_is_no_prior():
     DenseNavigator(views(5), [F] * 4, [3])
 
 
+def test_an_off_route_view_gives_its_own_planned_action():
+  # Node k holds two views: on the line (planned: forward) and off it (planned: the turn back, Right). A live
+  # frame that looks like the off-route view of node 12 gets Right, executed at rank 2; one that looks like
+  # the on-line view gets the flight's forward.
+  on, off = views(30, seed=0), views(30, seed=7)
+  acts = np.stack([[F] * 29 + [S], [R] * 29 + [S]], 1)
+  n = DenseNavigator(np.stack([on, off], 1), acts, [10, 20, 29])
+  assert n.localiser.features.shape[:2] == (30, 2)
+  walk(n, on, 12)
+  d, _ = n.decide([L, R, F, U, D, B, S], off[12], 1)
+  assert (n.localiser.k, n.localiser.v) == (12, 1) and d.source == "dense_preop" and d.action == R
+  assert d.info["view"] == 1
+  d, props = n.decide([L, R, F, U, D, B, S], on[12], 1)
+  assert n.localiser.v == 0 and d.action == F and props == {"dense_preop": F}
+  with pytest.raises(ValueError, match="node views"):
+    DenseNavigator(np.stack([on, off], 1), acts[:, :1], [10, 20, 29])
+
+
 def test_critic_ranks_every_differing_candidate_when_asked():
   seen = []
 
