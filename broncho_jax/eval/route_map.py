@@ -30,7 +30,9 @@ from broncho_jax.sim import kinematics, planner, render
 from broncho_jax.sim import oracle as oracle_lib
 from broncho_jax.sim.appearance import virtual_appearance
 
-NODE_BUCKET = 32    # views render in batches of a multiple of this: one compile for every plan length
+# Views render, and planned actions are computed, in calls of exactly CHUNK poses: one compile of each for every
+# plan length and number of views (a shape per plan cost a renderer compile per plan: minutes on a loaded CPU).
+CHUNK = 256
 _ROUTES: dict[tuple, tuple] = {}   # (id(plan), off_route) -> (plan, route)
 
 
@@ -42,14 +44,23 @@ def _planned_actions(path, carries, positions, rotations, subgoal_s, ocfg, scene
   return out.action
 
 
+def _chunks(n: int):
+  """Slices of CHUNK over n items; the last is padded by the caller, so every call has the same shape."""
+  return [slice(a, min(a + CHUNK, n)) for a in range(0, n, CHUNK)]
+
+
+def _pad(x: np.ndarray) -> np.ndarray:
+  return np.concatenate([x, np.repeat(x[-1:], CHUNK - len(x), 0)]) if len(x) < CHUNK else x
+
+
 def _render_virtual(scene, positions, rotations, cfg) -> np.ndarray:
-  n = len(positions)
-  pad = -n % NODE_BUCKET
-  ppos = np.concatenate([positions, np.repeat(positions[-1:], pad, 0)])
-  prot = np.concatenate([rotations, np.repeat(rotations[-1:], pad, 0)])
-  keys = jax.random.split(jax.random.key(0), len(ppos))   # the virtual style draws no noise
-  views, _ = render.render_frames(scene, ppos, prot, virtual_appearance(), keys, cfg=cfg, style="virtual")
-  return np.asarray(render.to_uint8(views))[:n]
+  out = []
+  for sl in _chunks(len(positions)):
+    keys = jax.random.split(jax.random.key(0), CHUNK)   # the virtual style draws no noise
+    views, _ = render.render_frames(scene, _pad(positions[sl]), _pad(rotations[sl]), virtual_appearance(), keys,
+                                    cfg=cfg, style="virtual")
+    out.append(np.asarray(render.to_uint8(views))[: sl.stop - sl.start])
+  return np.concatenate(out)
 
 
 def off_route_poses(scene, positions, rotations, off_route, spec) -> tuple[np.ndarray, np.ndarray]:
@@ -90,12 +101,16 @@ def dense_route(env: env_lib.BatchedEnv, plan: planner.Plan, off_route: tuple = 
   if v > 1:
     # The subgoal a node flies toward: the first keyframe at or after it.
     active = np.minimum(np.searchsorted(np.sort(subgoal_nodes), np.arange(n)), plan.num_subgoals - 1)
-    flat_pos = jnp.asarray(pos_v[:, 1:].reshape(-1, 3))
-    carries = jax.vmap(oracle_lib.initial_carry, in_axes=(None, 0))(plan.path, flat_pos)
-    sub_s = jnp.asarray(np.repeat(np.asarray(plan.subgoal_s)[active], v - 1), jnp.float32)
-    off = _planned_actions(plan.path, carries, flat_pos, jnp.asarray(rot_v[:, 1:].reshape(-1, 3, 3)), sub_s,
-                           cfg.oracle, scene)
-    actions[:, 1:] = np.asarray(off, np.int64).reshape(n, v - 1)
+    flat_pos, flat_rot = pos_v[:, 1:].reshape(-1, 3), rot_v[:, 1:].reshape(-1, 3, 3)
+    sub_s = np.repeat(np.asarray(plan.subgoal_s, np.float32)[active], v - 1)
+    off = []
+    for sl in _chunks(len(flat_pos)):
+      p = jnp.asarray(_pad(flat_pos[sl]), jnp.float32)
+      carries = jax.vmap(oracle_lib.initial_carry, in_axes=(None, 0))(plan.path, p)
+      a = _planned_actions(plan.path, carries, p, jnp.asarray(_pad(flat_rot[sl]), jnp.float32),
+                           jnp.asarray(_pad(sub_s[sl])), cfg.oracle, scene)
+      off.append(np.asarray(a, np.int64)[: sl.stop - sl.start])
+    actions[:, 1:] = np.concatenate(off).reshape(n, v - 1)
   route = (views, actions, subgoal_nodes)
   _ROUTES[key] = (plan, route)
   return route
