@@ -30,6 +30,7 @@ import numpy as np
 from broncho_jax.actions import Action
 from broncho_jax.configs.inputs import AugmentParams  # noqa: F401  (re-exported)
 from broncho_jax.constants import FRAME_HEIGHT, FRAME_WIDTH
+from data_pipeline.sources import flip_pose
 
 FRAME_KEYS = ("obs", "context", "future")  # stacks of camera frames (T, H, W, 3)
 _HFLIP = np.arange(len(Action))
@@ -78,6 +79,8 @@ def flip_example(example: dict[str, Any], horizontal: bool) -> dict[str, Any]:
   for key in FRAME_KEYS + ("goal",):
     if key in out:
       out[key] = np.ascontiguousarray(np.flip(out[key], axis=axis))
+  if "aux_pose" in out:   # the subgoal's pose in the camera frame mirrors with the frames
+    out["aux_pose"] = flip_pose(out["aux_pose"], horizontal)
   return out
 
 

@@ -72,7 +72,7 @@ def make_source(config, path: str, split: str):
   """The random-access source of one mixture component for the configured example kind."""
   common = dict(split=split, val_fraction=config.val_fraction, split_salt=config.split_salt)
   if config.kind == "policy":
-    return StepSource(path, history=config.history, **common)
+    return StepSource(path, history=config.history, aux=bool(config.get("aux_targets", False)), **common)
   if config.kind == "world_model":
     return WindowSource(path, context=config.context, horizon=config.horizon, **common)
   raise ValueError(f"unknown input kind {config.kind!r}; valid: 'policy', 'world_model'")

@@ -24,7 +24,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
-from broncho_jax.actions import NUM_ACTIONS
+from broncho_jax.actions import NUM_ACTIONS, Action
 from broncho_jax.sim.appearance import DOMAINS
 from data_pipeline import tfds_io
 
@@ -147,6 +147,15 @@ class _StepReader:
           f"episode table puts episode {episode['episode_id']} step {step} there (records out of episode order)")
     return rec
 
+  def aux_fields(self, index: int) -> tuple[int, int, np.ndarray]:
+    """(action, subgoal_index, pose (7,)) of record `index`: what the auxiliary targets are derived from."""
+    fm = self.fields(index)
+    try:
+      pose = np.asarray(fm["observation/pose"].float_list.value, np.float32)
+      return int(fm["action"].int64_list.value[0]), int(fm["subgoal_index"].int64_list.value[0]), pose
+    except (IndexError, KeyError) as e:
+      raise CorruptRecordError(f"{self.path}: record {index}: no subgoal_index/pose for auxiliary targets") from e
+
   def image(self, rec: dict, key: str, index: int) -> np.ndarray:
     try:
       return decode_png(rec[key])
@@ -192,19 +201,125 @@ class _EpisodeIndexed(abc.ABC):
     return np.int32(DOMAIN_IDS[domain])
 
 
+# ------------------------------------------------------------------------------------------ auxiliary targets
+# What the simulator records for free beside the label: steps to the subgoal, and the subgoal's pose seen from
+# the frame (StepSource(aux=True); the reactive task's auxiliary heads).
+#
+# Why: the reactive agent's only target is one of 7 actions, and its goal image is needed only at switches and
+# bifurcations, so cross-entropy alone lets it fly by the frame (issue #20: shuffled goals cost it 2 points of
+# accuracy). ViNT trains a temporal-distance head beside its actions for exactly this: predicting how far the goal
+# is cannot be done without comparing frame and goal. Both targets come from fields every built step dataset
+# already holds (action, subgoal_index, observation/pose, the episode table): no rebuild.
+#
+# Where the subgoal "is". The planner's subgoal poses are not stored, but the expert's label says when a subgoal's
+# view is reached: it labels SWITCH there (sim/oracle.py). So, within the maximal run of equal `subgoal_index` that
+# holds step s, the subgoal is reached at the first step t >= s labelled SWITCH; then
+# - distance(s) = t - s control steps (ViNT's temporal distance; 0 at the switch and at missed-switch overshoots,
+#   which are labelled switch too);
+# - pose(s) = the pose of step t in the camera frame of step s: translation R_s^T (p_t - p_s) in mm and the
+#   rotation vector of R_s^T R_t in radians (OpenCV camera: x right, y down, z forward; sim/pose.py).
+# A run with no SWITCH after s (the last subgoal, cut at the episode's end; a goal-relabelled segment that leaves
+# the other route before its subgoal) has no target there: `valid` is False and the loss skips the row. The same
+# rule holds for relabelled copies (their labels are the oracle's toward the relabelled goal), so every target
+# agrees with the action label of its own instance.
+#
+# Flips (augment.py) mirror the frames, so the pose target is mirrored with them (`flip_pose`); the small affine
+# jitter of the observations is not undone (a few pixels and degrees, below what the heads resolve).
+POSE_DIMS = 6                 # translation (3, mm) + rotation vector (3, rad)
+
+
+def matrix_from_quats(q: np.ndarray) -> np.ndarray:
+  """(N, 4) unit quaternions w, x, y, z -> (N, 3, 3) world_from_camera rotations (vectorised sim/pose.py)."""
+  q = np.asarray(q, np.float64)
+  q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+  w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+  return np.stack([
+      np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+      np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+      np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], axis=-2)
+
+
+def rotation_vectors(r: np.ndarray) -> np.ndarray:
+  """(N, 3, 3) rotations -> (N, 3) axis * angle (rad). Relative rotations here stay far below pi (a subgoal is
+  a few bends away), so the log map's plain formula is used, with its small-angle limit."""
+  cos = np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
+  angle = np.arccos(cos)
+  axis = np.stack([r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], -1)
+  sin = np.sin(angle)
+  factor = np.where(sin > 1e-6, angle / (2.0 * np.where(sin > 1e-6, sin, 1.0)), 0.5)   # theta/(2 sin): ->1/2
+  return axis * factor[:, None]
+
+
+def relative_poses(pose_from: np.ndarray, pose_to: np.ndarray) -> np.ndarray:
+  """(N, 7) poses (position mm, quaternion wxyz) -> (N, 6): `pose_to` in the camera frame of `pose_from`."""
+  r_from, r_to = matrix_from_quats(pose_from[:, 3:]), matrix_from_quats(pose_to[:, 3:])
+  delta = np.asarray(pose_to[:, :3], np.float64) - np.asarray(pose_from[:, :3], np.float64)
+  t = np.einsum("nji,nj->ni", r_from, delta)                       # R_from^T (p_to - p_from)
+  rel = np.einsum("nji,njk->nik", r_from, r_to)                    # R_from^T R_to
+  return np.concatenate([t, rotation_vectors(rel)], axis=1).astype(np.float32)
+
+
+def episode_targets(action: np.ndarray, subgoal: np.ndarray, pose: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """One episode's (distance (T,) float32 steps, pose (T, 6) float32, valid (T,) bool), by the rule above."""
+  action, subgoal = np.asarray(action), np.asarray(subgoal)
+  t = len(action)
+  reach = np.full(t, -1, np.int64)        # index of the step where s's subgoal is reached, -1: never
+  nxt = -1
+  for s in range(t - 1, -1, -1):          # backwards: the next SWITCH of the same subgoal run
+    if s + 1 < t and subgoal[s + 1] != subgoal[s]:
+      nxt = -1                            # a new run starts after s: its switches are not s's
+    if action[s] == int(Action.SWITCH):
+      nxt = s
+    reach[s] = nxt
+  valid = reach >= 0
+  idx = np.where(valid, reach, np.arange(t))
+  distance = np.where(valid, idx - np.arange(t), 0).astype(np.float32)
+  rel = relative_poses(np.asarray(pose, np.float32), np.asarray(pose, np.float32)[idx])
+  rel[~valid] = 0.0
+  return distance, rel, valid
+
+
+# Which target components a mirror negates: a horizontal (image-x) mirror is M = diag(-1, 1, 1) in the camera
+# frame; a translation becomes M t, a rotation vector (an axial vector) det(M) M r = (r_x, -r_y, -r_z).
+_HFLIP_SIGN = np.asarray([-1, 1, 1, 1, -1, -1], np.float32)
+_VFLIP_SIGN = np.asarray([1, -1, 1, -1, 1, -1], np.float32)
+
+
+def flip_pose(target: np.ndarray, horizontal: bool) -> np.ndarray:
+  """The pose target of the mirrored frames (augment.flip_example)."""
+  return (np.asarray(target, np.float32) * (_HFLIP_SIGN if horizontal else _VFLIP_SIGN)).astype(np.float32)
+
+
 class StepSource(_EpisodeIndexed):
   """Policy examples: (P+1 history frames oldest first, subgoal) -> expert action, one per step of a split.
 
   At the start of an episode the history is padded by repeating its first frame, the way the runtime fills
   its frame buffer before it has P past frames; a history never reaches into the previous episode.
+
+  `aux=True` adds aux_distance (), aux_pose (6,) and aux_valid () (the section below): derived once, at
+  construction, from one pass over the split's records (~15 us each), and kept as arrays indexed by example.
   """
 
   def __init__(self, path: str, *, split: str = "all", history: int = 1, val_fraction: float = 0.1,
-               split_salt: str = ""):
+               split_salt: str = "", aux: bool = False):
     if history < 0:
       raise ValueError(f"history must be >= 0, got {history}")
     self.history = history
     super().__init__(path, split, val_fraction, split_salt)
+    self._aux = self._aux_targets() if aux else None
+
+  def _aux_targets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per example (anchor order): distance, pose, valid."""
+    parts = []
+    for row in self.episodes:
+      start, length = int(row["start"]), int(row["length"])
+      action, subgoal, pose = zip(*(self._reader.aux_fields(j) for j in range(start, start + length)))
+      parts.append(episode_targets(np.asarray(action), np.asarray(subgoal), np.stack(pose)))
+    if not parts:
+      return np.zeros(0, np.float32), np.zeros((0, POSE_DIMS), np.float32), np.zeros(0, bool)
+    # Anchors are every step of every episode, in table order (_anchor_range = (0, length)).
+    return tuple(np.concatenate(p) for p in zip(*parts))
 
   def _anchor_range(self, length: int) -> tuple[int, int]:
     return 0, length
@@ -218,7 +333,11 @@ class StepSource(_EpisodeIndexed):
     for j in range(max(index - self.history, start), index):
       decoded[j] = self._reader.image(self._reader.record(j, episode), "observation/image", j)
     history = [decoded[max(index - back, start)] for back in range(self.history, -1, -1)]
-    return {
+    aux = {}
+    if self._aux is not None:
+      distance, pose, valid = self._aux
+      aux = {"aux_distance": distance[i], "aux_pose": pose[i], "aux_valid": valid[i]}
+    return {**aux,
         "obs": np.stack(history),
         "goal": self._reader.image(rec, "observation/goal", index),
         "action": np.int32(rec["action"]),

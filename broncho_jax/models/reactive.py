@@ -22,10 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from broncho_jax.models.conv_encoder import ConvEncoder
+from broncho_jax.models.conv_encoder import AlexNetEncoder, ConvEncoder
 from broncho_jax.models.efficientnet import EfficientNet
 from broncho_jax.models.layers import Dense, LayerNorm, compute_dtype, like
-from broncho_jax.configs.model_configs import VARIANTS, ReactiveConfig, reactive_config  # noqa: F401  (re-exported: configs live apart from flax)
+from broncho_jax.configs.model_configs import AUX_DIMS, VARIANTS, ReactiveConfig, reactive_config  # noqa: F401  (re-exported: configs live apart from flax)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -100,7 +100,9 @@ class ActionHead(nnx.Module):
     self.mlp = nnx.List([Dense(a, b, rngs=rngs) for a, b in zip(dims[:-1], dims[1:])])
     self.logits = Dense(dims[-1], cfg.num_actions, rngs=rngs)
 
-  def __call__(self, tokens: jax.Array) -> jax.Array:
+  def features(self, tokens: jax.Array) -> jax.Array:
+    """(B, S, d) tokens -> (B, mlp_dims[-1]): the last hidden layer, which the classifier (and ViNT's distance
+    head, here the auxiliary heads) read."""
     b, s, _ = tokens.shape
     x = tokens + like(self.positions[...][:s], tokens)
     mask = jnp.tril(jnp.ones((s, s), bool)) if self.causal else None
@@ -109,7 +111,10 @@ class ActionHead(nnx.Module):
     x = x.reshape(b, -1)
     for linear in self.mlp:
       x = jax.nn.relu(linear(x))
-    return self.logits(x).astype(jnp.float32)   # the loss (and the runtime) see float32 logits
+    return x
+
+  def __call__(self, tokens: jax.Array) -> jax.Array:
+    return self.logits(self.features(tokens)).astype(jnp.float32)   # the loss (and the runtime) see float32
 
 
 def build_encoder(cfg: ReactiveConfig, in_channels: int, rngs: nnx.Rngs) -> nnx.Module:
@@ -118,7 +123,12 @@ def build_encoder(cfg: ReactiveConfig, in_channels: int, rngs: nnx.Rngs) -> nnx.
     return EfficientNet(cfg.backbone(in_channels), rngs=rngs)
   if cfg.encoder == "cnn":
     return ConvEncoder(in_channels, cfg.cnn_channels, cfg.cnn_strides, pool=cfg.cnn_pool, rngs=rngs)
-  raise ValueError(f"encoder must be 'efficientnet' or 'cnn', not {cfg.encoder!r}")
+  if cfg.encoder == "alexnet":
+    if not cfg.normalize:   # AlexNet's input scaling is ImageNet's mean/std (conv_encoder.py, AlexNetEncoder)
+      raise ValueError("encoder='alexnet' needs normalize=True: its weights expect ImageNet-normalised frames")
+    return AlexNetEncoder(in_channels, layers=cfg.alexnet_layers, frozen=cfg.alexnet_frozen,
+                          adapter=cfg.alexnet_adapter, adapter_stride=cfg.alexnet_adapter_stride, rngs=rngs)
+  raise ValueError(f"encoder must be 'efficientnet', 'cnn' or 'alexnet', not {cfg.encoder!r}")
 
 
 class ReactiveAgent(nnx.Module):
@@ -136,6 +146,8 @@ class ReactiveAgent(nnx.Module):
     self.obs_proj = Dense(feat, cfg.d_model, rngs=rngs)
     self.goal_proj = Dense(feat, cfg.d_model, rngs=rngs)
     self.head = ActionHead(cfg, rngs=rngs)
+    if cfg.aux_names:   # only then: a model without them keeps the parameter tree of every earlier run
+      self.aux_head = Dense(cfg.mlp_dims[-1], sum(AUX_DIMS[n] for n in cfg.aux_names), rngs=rngs)
 
   def _prepare(self, images: jax.Array) -> jax.Array:
     # Normalised in float32, then cast once to the compute dtype: every layer follows it (layers.like).
@@ -159,14 +171,29 @@ class ReactiveAgent(nnx.Module):
     """(B, T, d) observation embeddings (oldest first) + (B, d) goal embedding -> (B, num_actions) logits."""
     return self.head(jnp.concatenate([obs_emb, goal_emb[:, None]], axis=1))
 
-  def __call__(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
+  def _tokens(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
     b, t = obs.shape[:2]
     if t != self.cfg.context_size + 1:
       raise ValueError(f"expected {self.cfg.context_size + 1} observation frames, got {t}")
     # All history frames go through the obs encoder as one batch (so BatchNorm sees them together, as in ViNT).
     obs_emb = self.encode_obs(obs.reshape((b * t,) + obs.shape[2:])).reshape(b, t, -1)
     goal_emb = self.encode_goal(goal, obs[:, -1])
-    return self.decide(obs_emb, goal_emb)
+    return jnp.concatenate([obs_emb, goal_emb[:, None]], axis=1)
+
+  def __call__(self, obs: jax.Array, goal: jax.Array) -> jax.Array:
+    return self.head(self._tokens(obs, goal))
+
+  def with_aux(self, obs: jax.Array, goal: jax.Array) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """(logits, {aux name: (B, width) float32}) from one forward: the training loss's view of the model. The
+    logits are the same as `__call__`'s; the heads read the classifier's input, as ViNT's distance head."""
+    feat = self.head.features(self._tokens(obs, goal))
+    logits = self.head.logits(feat).astype(jnp.float32)
+    if not self.cfg.aux_names:
+      return logits, {}
+    out = self.aux_head(feat).astype(jnp.float32)
+    widths = [AUX_DIMS[n] for n in self.cfg.aux_names]
+    parts = jnp.split(out, np.cumsum(widths)[:-1].tolist(), axis=-1)
+    return logits, dict(zip(self.cfg.aux_names, parts))
 
 
 def count_params(model: nnx.Module) -> int:

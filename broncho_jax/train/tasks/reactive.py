@@ -24,6 +24,7 @@ class ReactiveTask:
 
   def __init__(self):
     self.class_weights = None   # set from config.loss by build_model; None is the paper's plain L_CE
+    self.aux = {}               # aux target name -> (weight, scale); empty unless model.aux_targets names some
 
   def configure_loss(self, config) -> None:
     """`config.loss.class_weights`: one weight per action (empty: unweighted). The weighted mean
@@ -36,6 +37,18 @@ class ReactiveTask:
     if any(w < 0 for w in weights) or (weights and sum(weights) <= 0):
       raise ValueError(f"loss.class_weights must be non-negative and not all zero, got {weights}")
     self.class_weights = tuple(float(w) for w in weights) or None
+    # Auxiliary targets (data_pipeline/sources.py, "auxiliary targets"): a masked mean squared error per head, on targets
+    # divided by a scale so that both are O(1) (distance in units of `aux_distance_scale` steps, translation in
+    # units of `aux_pose_scale_mm`; rotation vectors in radians already are), weighted beside the cross-entropy.
+    loss_cfg = config.get("loss", {})
+    names = [n for n in str(config.model.get("aux_targets", "") or "").split("+") if n]
+    self.aux = {}
+    for name in names:
+      weight = float(loss_cfg.get(f"aux_{name}_weight", 0.5))
+      scale = float(loss_cfg.get("aux_distance_scale" if name == "distance" else "aux_pose_scale_mm", 10.0))
+      if weight < 0 or scale <= 0:
+        raise ValueError(f"loss.aux_{name}_weight must be >= 0 and its scale > 0, got {weight}, {scale}")
+      self.aux[name] = (weight, scale)
 
   def build_model(self, config, rngs: nnx.Rngs) -> nnx.Module:
     from broncho_jax.models import reactive
@@ -45,10 +58,31 @@ class ReactiveTask:
   def logits(self, model, batch):
     return model(batch["obs"], batch["goal"])
 
+  def aux_loss(self, outputs: dict, batch) -> tuple[jax.Array, dict]:
+    """sum_k w_k * masked MSE_k over the rows whose target exists (batch["aux_valid"]), and each MSE."""
+    valid = batch["aux_valid"].astype(jnp.float32)
+    count = jnp.maximum(jnp.sum(valid), 1.0)
+    total, metrics = jnp.float32(0.0), {}
+    for name, (weight, scale) in self.aux.items():
+      if name == "distance":
+        target = batch["aux_distance"][:, None] / scale
+      else:   # translation in scale-mm units, rotation vector in radians
+        pose = batch["aux_pose"]
+        target = jnp.concatenate([pose[:, :3] / scale, pose[:, 3:]], axis=-1)
+      err = jnp.mean((outputs[name] - target) ** 2, axis=-1)
+      mse = jnp.sum(valid * err) / count
+      total = total + weight * mse
+      metrics[f"aux_{name}_mse"] = mse
+    return total, metrics
+
   def loss(self, model, batch, rng, train: bool):
     del rng  # dropout draws from the model's own RNG streams, carried in the train state
     model.train() if train else model.eval()
-    logits = self.logits(model, batch)
+    aux_metrics = {}
+    if self.aux:
+      logits, outputs = model.with_aux(batch["obs"], batch["goal"])
+    else:
+      logits = self.logits(model, batch)
     labels = batch["action"]
     ce = optax.softmax_cross_entropy_with_integer_labels(logits, labels)
     if self.class_weights is None:
@@ -56,9 +90,13 @@ class ReactiveTask:
     else:
       w = jnp.asarray(self.class_weights, ce.dtype)[labels]
       loss = jnp.sum(w * ce) / jnp.maximum(jnp.sum(w), 1e-12)
+    if self.aux:
+      extra, aux_metrics = self.aux_loss(outputs, batch)
+      aux_metrics["ce"] = loss
+      loss = loss + extra
     pred = jnp.argmax(logits, -1)
     in_set = jnp.take_along_axis(batch["acceptable"], pred[:, None], axis=1)[:, 0]
-    return loss, {"accuracy": jnp.mean(pred == labels), "acceptable_accuracy": jnp.mean(in_set)}
+    return loss, {"accuracy": jnp.mean(pred == labels), "acceptable_accuracy": jnp.mean(in_set), **aux_metrics}
 
   def eval_outputs(self, model, batch) -> dict:
     model.eval()
@@ -68,6 +106,9 @@ class ReactiveTask:
   def train_iterator(self, config, local_batch: int, process_index: int, process_count: int):
     from data_pipeline import pipeline
     cfg = _input_config(config, local_batch, process_index, process_count)
+    # The training examples carry the auxiliary targets only when a head needs them (evals never do).
+    with cfg.unlocked():
+      cfg.aux_targets = bool(str(config.model.get("aux_targets", "") or ""))
     return iter(pipeline.make_pipeline(cfg, train=True))
 
   def evaluate(self, config, eval_fn) -> dict:
