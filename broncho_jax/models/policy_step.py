@@ -128,6 +128,8 @@ def stream_params(model: nnx.Module, fold: bool = True, matmul_dtype: Any = jnp.
   """
   prepared = fold_batchnorm(model) if fold else nnx.clone(model)
   prepared.eval()
+  if hasattr(prepared, "aux_head"):   # training-only heads (ReactiveAgent.with_aux): no step reads them, so
+    del prepared.aux_head             # a bundle carries the same weights with or without them
   for path, module in _dot_modules(prepared):
     w = module.kernel[...].astype(matmul_dtype)
     if transpose_kernels and not module.kernel_transposed:

@@ -131,3 +131,7 @@ def test_tiny_run_with_aux_heads_trains_and_the_bundle_view_stays_seven_logits(a
   params = policy_step.stream_params(model)
   obs = jnp.zeros((1, 2) + FRAME_HW + (3,), jnp.uint8)
   assert policy_step.full_forward_logits(params, obs, obs[:, 0]).shape == (1, 7)
+  assert hasattr(model, "aux_head") and not hasattr(params.model, "aux_head")   # the step drops the heads
+  model.eval()
+  np.testing.assert_allclose(np.asarray(policy_step.full_forward_logits(params, obs, obs[:, 0])),
+                             np.asarray(model(obs, obs[:, 0])), rtol=1e-4, atol=1e-4)
