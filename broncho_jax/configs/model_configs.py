@@ -77,10 +77,10 @@ class ReactiveConfig:
   alexnet_frozen: bool = True
   alexnet_adapter: int = 64
   alexnet_adapter_stride: int = 2
-  # Auxiliary heads beside the action logits (data_pipeline/sources.py, "auxiliary targets"), trained with config.loss.aux_*:
-  # "" (none, the paper's), "distance" (steps to the subgoal, ViNT's distance head), "pose" (the subgoal's
-  # pose in the frame's camera: 3 translation + 3 rotation), or "distance+pose". The policy step and the
-  # bundle never read them: a policy outputs its 7 logits either way.
+  # Auxiliary heads beside the action logits (data_pipeline/sources.py, "auxiliary targets"), trained with
+  # config.loss.aux_*: "" (none, the paper's), "distance" (steps to the subgoal, ViNT's distance head), "pose"
+  # (the subgoal's pose in the frame's camera: 3 translation + 3 rotation), or "distance+pose". The policy step
+  # and the bundle never read them: a policy outputs its 7 logits either way.
   aux_targets: str = ""
 
   @classmethod

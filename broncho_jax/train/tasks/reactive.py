@@ -37,9 +37,10 @@ class ReactiveTask:
     if any(w < 0 for w in weights) or (weights and sum(weights) <= 0):
       raise ValueError(f"loss.class_weights must be non-negative and not all zero, got {weights}")
     self.class_weights = tuple(float(w) for w in weights) or None
-    # Auxiliary targets (data_pipeline/sources.py, "auxiliary targets"): a masked mean squared error per head, on targets
-    # divided by a scale so that both are O(1) (distance in units of `aux_distance_scale` steps, translation in
-    # units of `aux_pose_scale_mm`; rotation vectors in radians already are), weighted beside the cross-entropy.
+    # Auxiliary targets (data_pipeline/sources.py, "auxiliary targets"): a masked mean squared error per head, on
+    # targets divided by a scale so that both are O(1) (distance in units of `aux_distance_scale` steps,
+    # translation in units of `aux_pose_scale_mm`; rotation vectors in radians already are), weighted beside the
+    # cross-entropy.
     loss_cfg = config.get("loss", {})
     names = [n for n in str(config.model.get("aux_targets", "") or "").split("+") if n]
     self.aux = {}
