@@ -17,6 +17,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from broncho_jax.eval import closed_loop, hierarchy, metrics, plots, policies, stats
@@ -117,6 +118,19 @@ def load_critic(config) -> tuple[Any, dict[str, Any]]:
   return critic, {**info, "enabled": True}
 
 
+def method_specs(methods) -> list[ml_collections.ConfigDict]:
+  """The methods of an experiment config with attribute access. Why: a config's own methods are ConfigDicts,
+  but `--config.methods='[...]'` on the command line gives plain dicts (parsed JSON), which failed on
+  `spec.kind`. A method without a name or kind is refused with its position."""
+  out = []
+  for i, spec in enumerate(methods):
+    spec = {"workdir": "", "options": {}, **dict(spec)}
+    if not spec.get("name") or not spec.get("kind"):
+      raise ValueError(f"config.methods[{i}] needs a name and a kind, got {spec}")
+    out.append(ml_collections.ConfigDict(spec))
+  return out
+
+
 def run_experiment(config, workdir: str) -> dict[str, Any]:
   if config.get("runner", "") == "hierarchy_curve":   # experiments/hierarchy_curve.py: its own tables
     from broncho_jax.eval import curve
@@ -134,7 +148,7 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
     tree = airway_gen.tree_for(world.species, int(tree_seed))
     targets = _targets(world, tree)
     for seed in config.seeds:
-      for spec in config.methods:
+      for spec in method_specs(config.methods):
         source = spec.get("workdir", "")
         if spec.kind != "expert" and not (restore.is_run_dir(source) or policies.is_bundle_dir(source)):
           skipped.append(f"{spec.name}: no trained run or bundle at {source!r}")

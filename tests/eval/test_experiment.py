@@ -2,6 +2,8 @@
 import json
 import os
 
+import pytest
+
 from broncho_jax import configs
 from broncho_jax.eval import experiment
 from tests.runtime.conftest import make_tiny_run
@@ -37,3 +39,20 @@ def test_missing_critic_runs_turn_the_critic_off(tmp_path, caplog):
   cfg = configs.load_config("experiments/closed_loop_phantom.py:tiny,dit=")  # none configured: off, no warning
   assert experiment.load_critic(cfg) == (None, {"enabled": False, "dit_workdir": "", "vae_workdir": "runs/vae_small",
                                                 "reason": "no dit_workdir configured"})
+
+
+def test_methods_from_the_command_line_are_plain_dicts_and_still_run():
+  """`--config.methods='[...]'` gives parsed JSON (plain dicts) where a config gives ConfigDicts: both must
+  come out with attribute access and the defaults; a method without a kind is refused by its position."""
+  from broncho_jax.configs import closed_loop as cl
+  from broncho_jax.eval.experiment import method_specs
+  plain = [{"name": "expert", "kind": "expert"}, {"name": "vint", "kind": "reactive", "workdir": "bundles/x"}]
+  specs = method_specs(plain)
+  assert [(s.name, s.kind, s.workdir, dict(s.options)) for s in specs] == [
+      ("expert", "expert", "", {}), ("vint", "reactive", "bundles/x", {})]
+  cfg = cl.closed_loop_config("phantom", cl.parse_arg("tiny"), {},
+                              [cl.method("ours", "ours", "r", hierarchy="paper")])
+  (ours,) = method_specs(cfg.methods)
+  assert (ours.name, ours.kind, ours.workdir, ours.options.hierarchy) == ("ours", "ours", "r", "paper")
+  with pytest.raises(ValueError, match=r"config.methods\[1\]"):
+    method_specs([{"name": "a", "kind": "expert"}, {"name": "b"}])
