@@ -53,16 +53,6 @@ def _pad(x: np.ndarray) -> np.ndarray:
   return np.concatenate([x, np.repeat(x[-1:], CHUNK - len(x), 0)]) if len(x) < CHUNK else x
 
 
-def _render_virtual(scene, positions, rotations, cfg) -> np.ndarray:
-  out = []
-  for sl in _chunks(len(positions)):
-    keys = jax.random.split(jax.random.key(0), CHUNK)   # the virtual style draws no noise
-    views, _ = render.render_frames(scene, _pad(positions[sl]), _pad(rotations[sl]), virtual_appearance(), keys,
-                                    cfg=cfg, style="virtual")
-    out.append(np.asarray(render.to_uint8(views))[: sl.stop - sl.start])
-  return np.concatenate(out)
-
-
 def off_route_poses(scene, positions, rotations, off_route, spec) -> tuple[np.ndarray, np.ndarray]:
   """(N, V, 3) positions and (N, V, 3, 3) rotations: each node's pose, then that pose after each bend sequence
   of `off_route` (the robot's own kinematics, sim/kinematics.py, from a straight articulation)."""
@@ -95,7 +85,9 @@ def dense_route(env: env_lib.BatchedEnv, plan: planner.Plan, off_route: tuple = 
   subgoal_nodes = np.argmin(dist, axis=1)
   pos_v, rot_v = off_route_poses(scene, pos, rot, off_route, cfg.scope)
   v = pos_v.shape[1]
-  views = _render_virtual(scene, pos_v.reshape(n * v, 3), rot_v.reshape(n * v, 3, 3), cfg.render)
+  keys = jax.random.split(jax.random.key(0), n * v)   # the virtual style draws no noise
+  views = render.render_chunked(scene, pos_v.reshape(n * v, 3), rot_v.reshape(n * v, 3, 3), virtual_appearance(),
+                                keys, chunk=CHUNK, cfg=cfg.render, style="virtual")
   views = views.reshape((n, v) + views.shape[1:])
   actions = np.repeat(np.asarray(acts, np.int64)[:, None], v, 1)
   if v > 1:
