@@ -25,6 +25,7 @@ import cv2
 import numpy as np
 
 from broncho_jax.actions import NUM_ACTIONS, Action
+from broncho_jax.sim import pose as pose_lib
 from broncho_jax.sim.appearance import DOMAINS
 from data_pipeline import tfds_io
 
@@ -228,17 +229,6 @@ class _EpisodeIndexed(abc.ABC):
 POSE_DIMS = 6                 # translation (3, mm) + rotation vector (3, rad)
 
 
-def matrix_from_quats(q: np.ndarray) -> np.ndarray:
-  """(N, 4) unit quaternions w, x, y, z -> (N, 3, 3) world_from_camera rotations (vectorised sim/pose.py)."""
-  q = np.asarray(q, np.float64)
-  q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-  w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-  return np.stack([
-      np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-      np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-      np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], axis=-2)
-
-
 def rotation_vectors(r: np.ndarray) -> np.ndarray:
   """(N, 3, 3) rotations -> (N, 3) axis * angle (rad). Relative rotations here stay far below pi (a subgoal is
   a few bends away), so the log map's plain formula is used, with its small-angle limit."""
@@ -252,7 +242,7 @@ def rotation_vectors(r: np.ndarray) -> np.ndarray:
 
 def relative_poses(pose_from: np.ndarray, pose_to: np.ndarray) -> np.ndarray:
   """(N, 7) poses (position mm, quaternion wxyz) -> (N, 6): `pose_to` in the camera frame of `pose_from`."""
-  r_from, r_to = matrix_from_quats(pose_from[:, 3:]), matrix_from_quats(pose_to[:, 3:])
+  r_from, r_to = pose_lib.matrix_from_quat(pose_from[:, 3:]), pose_lib.matrix_from_quat(pose_to[:, 3:])
   delta = np.asarray(pose_to[:, :3], np.float64) - np.asarray(pose_from[:, :3], np.float64)
   t = np.einsum("nji,nj->ni", r_from, delta)                       # R_from^T (p_to - p_from)
   rel = np.einsum("nji,njk->nik", r_from, r_to)                    # R_from^T R_to

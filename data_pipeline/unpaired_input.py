@@ -120,7 +120,7 @@ def render_at_poses(tree_id: str, poses_Nx7: np.ndarray, style: str = "virtual",
   from data_pipeline import generate
   w = world_for_tree(tree_id)
   poses = np.asarray(poses_Nx7, np.float32)
-  rotations = np.stack([pose_lib.matrix_from_quat(q) for q in poses[:, 3:]]).astype(np.float32)
+  rotations = pose_lib.matrix_from_quat(poses[:, 3:]).astype(np.float32)
   params = appearance.virtual_appearance() if style == "virtual" else appearance.appearance_for_domain(
       "phantom", w.tree.seed)
   keys = np.asarray(jax.random.key_data(jax.random.split(jax.random.key(seed), len(poses))))

@@ -65,12 +65,13 @@ def quat_from_matrix(r: np.ndarray) -> np.ndarray:
 
 
 def matrix_from_quat(q) -> np.ndarray:
-  w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
-  return np.array([
-      [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-  ])
+  """Unit quaternions (..., 4) w, x, y, z -> world_from_camera rotations (..., 3, 3); one (4,) gives (3, 3)."""
+  q = np.asarray(q, np.float64)
+  w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+  return np.stack([
+      np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+      np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+      np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1)], axis=-2)
 
 
 def angle_between_deg(r_a: np.ndarray, r_b: np.ndarray) -> float:
