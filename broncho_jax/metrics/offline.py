@@ -100,9 +100,16 @@ def branch_choice(pred, acceptable: np.ndarray, groups) -> dict[str, float]:
   """Goal use at bifurcations: records that share a frame (`groups`) each pair it with another child's goal.
   A record counts as right when the predicted action is acceptable toward its own goal and toward none of
   the other goals of its group (a forward both children accept says nothing about the choice). Groups of
-  one record are skipped. Returns branch_choice (share of records right) and branch_pairs (groups)."""
+  one record are skipped.
+
+  A record is a test of goal use only when some action is acceptable toward its goal and toward no other
+  goal of its group: the contrast builder keeps pairs whose *labels* differ, yet their acceptable sets can
+  coincide (both children up-left of the frame: left and up acceptable to each, labelled left and up), and
+  then no policy can be right. `branch_choice` is the share right of those testable records;
+  `branch_choice_all` counts every record (so it is capped by `branch_testable`, their share), and
+  `branch_pairs` is the number of groups."""
   pred, acc, groups = np.asarray(pred), np.asarray(acceptable, bool), np.asarray(groups)
-  right, counted, n_groups = 0, 0, 0
+  right, counted, testable, n_groups = 0, 0, 0, 0
   for g in np.unique(groups):
     idx = np.flatnonzero(groups == g)
     if len(idx) < 2:
@@ -110,6 +117,11 @@ def branch_choice(pred, acceptable: np.ndarray, groups) -> dict[str, float]:
     n_groups += 1
     for i in idx:
       others = [j for j in idx if j != i]
-      right += int(acc[i, pred[i]] and not acc[others, pred[i]].any())
+      alone = acc[i] & ~acc[others].any(axis=0)    # the actions only this record's goal accepts
+      right += int(alone[pred[i]])
+      testable += int(alone.any())
       counted += 1
-  return {"branch_choice": right / counted if counted else float("nan"), "branch_pairs": float(n_groups)}
+  nan = float("nan")
+  return {"branch_choice": right / testable if testable else nan,
+          "branch_choice_all": right / counted if counted else nan,
+          "branch_testable": testable / counted if counted else nan, "branch_pairs": float(n_groups)}

@@ -19,9 +19,21 @@ def test_branch_choice_by_hand():
              {Action.UP})
   pred = [Action.LEFT, Action.RIGHT, Action.FORWARD, Action.RIGHT, Action.UP]
   res = offline.branch_choice(pred, acc, [0, 0, 1, 1, 2])
-  assert res == {"branch_choice": 3 / 4, "branch_pairs": 2.0}
+  assert res == {"branch_choice": 3 / 4, "branch_choice_all": 3 / 4, "branch_testable": 1.0, "branch_pairs": 2.0}
   blind = offline.branch_choice([Action.LEFT] * 4, acc[:4], [0, 0, 1, 1])   # one answer per frame
   assert blind["branch_choice"] == 2 / 4
+
+
+def test_records_no_action_can_tell_apart_are_not_tests_of_goal_use():
+  # Pair 0 as above. Pair 1: both children up-left of the frame, labelled left and up, each accepting both:
+  # whatever the policy answers is acceptable to both goals, so neither record can be right.
+  acc = _acc({Action.LEFT}, {Action.RIGHT}, {Action.LEFT, Action.UP}, {Action.LEFT, Action.UP})
+  res = offline.branch_choice([Action.LEFT, Action.RIGHT, Action.LEFT, Action.UP], acc, [0, 0, 1, 1])
+  assert res == {"branch_choice": 1.0, "branch_choice_all": 2 / 4, "branch_testable": 2 / 4, "branch_pairs": 2.0}
+  # A three-child split: an action the other two children both accept does not count for the first.
+  acc3 = _acc({Action.LEFT, Action.UP}, {Action.UP}, {Action.RIGHT})
+  res3 = offline.branch_choice([Action.UP, Action.UP, Action.RIGHT], acc3, [0, 0, 0])
+  assert res3 == {"branch_choice": 1 / 2, "branch_choice_all": 1 / 3, "branch_testable": 2 / 3, "branch_pairs": 1.0}
 
 
 def test_frame_groups_follow_consecutive_equal_frames():
