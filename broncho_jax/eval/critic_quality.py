@@ -118,7 +118,7 @@ def critic_picks(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, limit: in
 def reactive_picks(source: str, ds: ds_lib.DecisionSet, batch: int = 16) -> np.ndarray:
   """The reactive agent's preference between each decision's two candidates: the higher of their logits."""
   from broncho_jax.eval import policies
-  logits_fn, p = policies.policy_logits(source)
+  logits_fn, p = policies.window_logits(source)   # decisions are independent windows, not one stream
   hist = ds.history[:, -(p + 1):]
   if hist.shape[1] < p + 1:   # pad with the oldest frame, as the runtime does at episode start
     hist = np.concatenate([np.repeat(hist[:, :1], p + 1 - hist.shape[1], 1), hist], axis=1)

@@ -87,6 +87,20 @@ class BundleLogits:
     return out
 
 
+  def windows(self, obs, goal):
+    """Logits of independent windows (offline sets: decisions, benchmark records): each row's stream starts
+    afresh and is fed its own window oldest first, so no row sees another row's frames as its history (the
+    streaming `__call__` would carry the previous call's frames into the context)."""
+    obs, goal = np.asarray(obs), np.asarray(goal)
+    out = np.zeros((len(obs), len(self.policy.actions)), np.float32)
+    for i in range(len(obs)):
+      self.policy.state = self.initial
+      for k in range(obs.shape[1]):
+        out[i], _ = self.policy.step(obs[i, k], goal[i], k == 0)
+    self.states, self.goals = [], []   # the next streaming call starts every scope afresh
+    return out
+
+
 class _GreedyBundle:
   def __init__(self, logits: BundleLogits):
     self.logits = logits
@@ -104,6 +118,15 @@ def policy_logits(source: str):
   if is_bundle_dir(source):
     logits = BundleLogits(source)
     return logits, logits.context_size
+  return trained_logits(source), restore.history_frames(source)
+
+
+def window_logits(source: str):
+  """(batched logits fn over independent windows `(B, P+1, H, W, 3)`, P) of a run or a bundle: for a run the
+  full forward, for a bundle `BundleLogits.windows` (the deployed step, each row from a fresh stream)."""
+  if is_bundle_dir(source):
+    logits = BundleLogits(source)
+    return logits.windows, logits.context_size
   return trained_logits(source), restore.history_frames(source)
 
 

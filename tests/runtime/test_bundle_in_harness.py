@@ -32,3 +32,22 @@ def test_bundle_logits_keep_one_stream_per_scope(tiny_run, tiny_bundle):
       np.testing.assert_allclose(got[i], alone[i](obs[i:i + 1], goal[i:i + 1])[0], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(got, full(obs, goal), rtol=2e-3, atol=2e-3)
   assert not np.allclose(got[0], got[1], atol=1e-4), "the two scopes' logits differ: the test can see a mix-up"
+
+
+def test_bundle_windows_are_independent_of_the_rows_before_them(tiny_run, tiny_bundle):
+  """Offline sets (decisions, benchmark records) are independent windows: the bundle's logits of each equal
+  the run's full forward over that window, in whatever order the rows come (the stream would instead carry
+  the previous row's frame in as context)."""
+  rng = np.random.default_rng(1)
+  full, history = policies.window_logits(tiny_run)
+  windows, p = policies.window_logits(tiny_bundle)
+  assert p == history >= 1
+  obs = rng.integers(0, 255, (3, history + 1, 64, 85, 3), dtype=np.uint8)
+  goal = rng.integers(0, 255, (3, 64, 85, 3), dtype=np.uint8)
+  want = full(obs, goal)
+  np.testing.assert_allclose(windows(obs, goal), want, rtol=2e-3, atol=2e-3)
+  order = [2, 0, 1]
+  np.testing.assert_allclose(windows(obs[order], goal[order]), want[order], rtol=2e-3, atol=2e-3)
+  streamed = policies.BundleLogits(tiny_bundle)
+  streamed(obs[:1], goal[:1])
+  assert not np.allclose(streamed(obs[1:2], goal[1:2])[0], want[1], atol=2e-3), "the stream carries row 0 in"
