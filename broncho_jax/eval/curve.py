@@ -90,22 +90,25 @@ def run_curve(config, workdir: str, critic=None) -> dict:
     tree = airway_gen.tree_for(world.species, int(tree_seed))
     targets = experiment._targets(world, tree)
     env = env_lib.BatchedEnv(tree, experiment._env_config(world))   # plans once, flies every row
+    # Item access: errors given on the command line (--config.errors='[{"kind": ..., "rates": [...]}]') are plain
+    # dicts, the config's own are ConfigDicts; both index by key.
     for err in config.errors:
-      for rate in err.rates:
+      kind = err["kind"]
+      for rate in err["rates"]:
         for seed in config.seeds:
           for method in methods:
-            agent = controllable.ControllableReactive(err.kind, float(rate), rank=int(config.rank), seed=int(seed))
+            agent = controllable.ControllableReactive(kind, float(rate), rank=int(config.rank), seed=int(seed))
             ctl = make_controller(method, agent, config, critic)
             t1 = time.time()
             results = closed_loop.run_trials(tree, targets, ctl, max_steps=int(config.max_steps), seed=int(seed),
                                              cfg=experiment._env_config(world), env=env)
-            cell = cells.setdefault((err.kind, float(rate), method), {"success": [], "gen": [], "comps": {}})
+            cell = cells.setdefault((kind, float(rate), method), {"success": [], "gen": [], "comps": {}})
             for r in results:
               cell["success"].append(float(r.success))
               cell["gen"].append(float(r.max_generation))
               _add(cell["comps"], r.extras.get("components", {}))
             _write_rows(workdir, cells)   # after every flight: a run cut short keeps the rows it finished
-            logging.warning("curve %s %.2f %s on %s seed %s: %d/%d in %.0f s", err.kind, rate, method, tree.tree_id,
+            logging.warning("curve %s %.2f %s on %s seed %s: %d/%d in %.0f s", kind, rate, method, tree.tree_id,
                          seed, sum(r.success for r in results), len(results), time.time() - t1)
   rows = _write_rows(workdir, cells)
   figure = plot_curve(rows, os.path.join(workdir, "curve.png"))
