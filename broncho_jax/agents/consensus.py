@@ -24,9 +24,9 @@ from broncho_jax.actions import NUM_ACTIONS, Action
 
 logger = logging.getLogger(__name__)
 
-# "dense_preop", "veto" and "resync" are hierarchy "ours" (agents/navigator.py).
+# "dense_preop", "veto", "resync" and "commit" are hierarchy "ours" (agents/navigator.py).
 SOURCES = ("reactive", "preop", "preop_rejected", "llm", "critic", "llm_rejected", "hold", "dense_preop", "veto",
-           "resync")
+           "resync", "commit")
 # critic(history_frames, candidates (K, steps) int32, target_view) -> (scores (K,), best_index).
 Critic = Callable[[Any, np.ndarray, Any], tuple[Sequence[float], int]]
 

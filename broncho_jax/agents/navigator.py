@@ -51,11 +51,12 @@ component) so the caller's decision log can count who proposed what. Numpy and r
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 
 import numpy as np
 
-from broncho_jax.actions import NUM_ACTIONS, Action
+from broncho_jax.actions import NUM_ACTIONS, OPPOSED, Action
 from broncho_jax.agents.consensus import Decision
 from broncho_jax.metrics.correlation import ncc_features
 
@@ -82,6 +83,8 @@ class NavigatorConfig:
   heading: bool = False
   heading_lookahead: int = 2      # the plan's turns a little ahead count: a turn is due before its node
   heading_margin: int = 2         # steps; one step of slack for the localiser's node jitter
+  switch_margin: float = 0.0      # hysteresis: a new node/view must beat the current one's similarity by this
+  commit_cycles: int = 0          # on a two-cycle bend loop, hold the strategic side's bend this many cycles
 
 
 def lumen_x(frames: np.ndarray, quantile: float = 0.1) -> np.ndarray:
@@ -96,17 +99,36 @@ def lumen_x(frames: np.ndarray, quantile: float = 0.1) -> np.ndarray:
   return (dark * xs).sum(1) / np.maximum(dark.sum(1), 1) / w - 0.5
 
 
+def bend_loop_side(executed: list[tuple[int | None, str]]) -> int | None:
+  """The strategic side's bend of a two-cycle loop, or None. `executed` is the last four (action, source)
+  pairs; a loop is A, reverse(A), A, reverse(A) with A a bend, i.e. the scope back at the same pose every two
+  cycles, where the same frames give the same decisions for ever. When one of the two bends came from the
+  reactive agent and the other from the strategic side, the strategic side's is returned: the reactive agent
+  is undoing the plan's correction."""
+  if len(executed) < 4:
+    return None
+  (a0, s0), (a1, s1), (a2, s2), (a3, s3) = executed[-4:]
+  if a0 not in (LEFT, RIGHT, UP, DOWN) or a1 != int(OPPOSED[Action(a0)]) or (a2, a3) != (a0, a1):
+    return None
+  reactive = {a for a, s in ((a0, s0), (a1, s1), (a2, s2), (a3, s3)) if s == "reactive"}
+  strategic = {a for a, s in ((a0, s0), (a1, s1), (a2, s2), (a3, s3)) if s != "reactive"}
+  if len(reactive) == 1 and len(strategic) == 1 and reactive != strategic:
+    return strategic.pop()
+  return None
+
+
 class TopologicalLocaliser:
   """The nearest view of a route's nodes to a live frame, searched around the last node. `node_views` is
   (N, H, W, 3) (one view per node) or (N, V, H, W, 3) (V views per node: on the route, then off it); the match
   sets the node `k` and the view `v`."""
 
-  def __init__(self, node_views: np.ndarray, back: int = 4, ahead: int = 6):
+  def __init__(self, node_views: np.ndarray, back: int = 4, ahead: int = 6, switch_margin: float = 0.0):
     views = np.asarray(node_views)
     views = views[:, None] if views.ndim == 4 else views
     n, v = views.shape[:2]
     self.features = ncc_features(views.reshape((n * v,) + views.shape[2:])).reshape(n, v, -1)
     self.back, self.ahead = int(back), int(ahead)
+    self.switch_margin = float(switch_margin)
     self.k, self.v = 0, 0
 
   def reset(self, k: int = 0) -> None:
@@ -116,6 +138,11 @@ class TopologicalLocaliser:
     lo, hi = max(0, self.k - self.back), min(len(self.features), self.k + self.ahead + 1)
     sims = self.features[lo:hi] @ ncc_features(frame)[0]            # (window, V)
     k, v = np.unravel_index(int(np.argmax(sims)), sims.shape)
+    # Hysteresis (switch_margin > 0): the current match stays unless another beats it on this frame by the
+    # margin, so two look-alike nodes or views cannot take turns cycle by cycle (ViNT's closest-node flicker).
+    held = float(sims[self.k - lo, self.v])
+    if float(sims[k, v]) - held < self.switch_margin:
+      return self.k, held
     self.k, self.v = lo + int(k), int(v)
     return self.k, float(sims.max())
 
@@ -139,21 +166,30 @@ class DenseNavigator:
     if not 1 <= cfg.topk <= NUM_ACTIONS:
       raise ValueError(f"topk must be in 1..{NUM_ACTIONS}, got {cfg.topk}")
     self.cfg = cfg
-    self.localiser = TopologicalLocaliser(node_views, cfg.back, cfg.ahead)
+    self.localiser = TopologicalLocaliser(node_views, cfg.back, cfg.ahead, cfg.switch_margin)
     self.node_x = lumen_x(node_views[:, 0], cfg.servo_quantile) if cfg.servo else None
     # Net right-minus-left turns of the planning flight before each node (index N: the whole flight).
     on = self.node_actions[:, 0]
     side = (on == RIGHT).astype(int) - (on == LEFT).astype(int)
     self.plan_turns = np.concatenate([[0], np.cumsum(side)])
     self.turns = 0
+    self.executed = collections.deque(maxlen=4)   # (action, source) of the last cycles, for the loop detector
+    self.commit, self.commit_left = None, 0
 
   def reset(self) -> None:
     self.localiser.reset(0)
     self.turns = 0
+    self.executed.clear()
+    self.commit, self.commit_left = None, 0
 
-  def record(self, action) -> None:
-    """The action executed this cycle (by whichever component), for the heading's dead reckoning."""
+  def record(self, action, source: str = "") -> None:
+    """The action executed this cycle and who decided it, for the heading's dead reckoning and the loop
+    detector."""
     self.turns += int(action == RIGHT) - int(action == LEFT) if action is not None else 0
+    self.executed.append((None if action is None else int(action), source))
+    if self.cfg.commit_cycles and self.commit is None:
+      self.commit = bend_loop_side(list(self.executed))
+      self.commit_left = self.cfg.commit_cycles if self.commit is not None else 0
 
   def prior(self, k: int, v: int = 0) -> int:
     """The planned motion from view v of node k; a switch there (a subgoal's node, the final one) is no motion,
@@ -190,6 +226,13 @@ class DenseNavigator:
         return Decision(SWITCH, "resync", info), {"resync": SWITCH}
     if top1 == SWITCH:        # a switch oversight let through (or no oversight): the reactive agent's own
       return None, {}
+    if self.commit is not None:
+      side, self.commit_left = self.commit, self.commit_left - 1
+      if self.commit_left <= 0:
+        self.commit = None
+      # Inside the reactive top-K only, as every prior: the loop is broken by not undoing the plan's bend.
+      if top1 == int(OPPOSED[Action(side)]) and side in top:
+        return Decision(side, "commit", {**info, "rank": ranked.index(side)}), {"commit": side}
     if cfg.dense_prior and prior != top1:
       if prior in top:
         return Decision(prior, "dense_preop", {**info, "rank": ranked.index(prior)}), {"dense_preop": prior}

@@ -212,7 +212,7 @@ class HierarchicalController:
         props = {**_paper_proposals(d, ranked[0]), **props}
       self.compute_s[i] += share + (time.perf_counter() - t1)
       if self.navigators[i] is not None:
-        self.navigators[i].record(d.action)
+        self.navigators[i].record(d.action, d.source)
       ok = None if d.action is None else bool(self.probe.decision(i)[1][int(d.action)])
       self.cycle_logs[i].append({"step": int(self.env.t), "source": d.source, "action": d.action,
                                  "acceptable": ok, "proposals": props, "subgoal": j})

@@ -4,7 +4,8 @@ import pytest
 
 from broncho_jax.actions import Action
 from broncho_jax.agents.consensus import Consensus, StrategicProposal
-from broncho_jax.agents.navigator import DenseNavigator, NavigatorConfig, TopologicalLocaliser, lumen_x
+from broncho_jax.agents.navigator import (DenseNavigator, NavigatorConfig, TopologicalLocaliser, bend_loop_side,
+                                           lumen_x)
 from broncho_jax.metrics.correlation import ncc
 
 F, B, L, R, U, D, S = (int(a) for a in Action)
@@ -178,3 +179,43 @@ def test_heading_turns_back_once_the_scope_has_turned_further_than_the_plan():
   assert d.action == F and "heading_owed" not in d.info
   on.reset()
   assert on.turns == 0
+
+
+def test_bend_loop_side_is_the_strategic_bend_of_a_two_cycle_loop_only():
+  rl = [(R, "dense_preop"), (L, "reactive"), (R, "dense_preop"), (L, "reactive")]
+  assert bend_loop_side(rl) == R
+  assert bend_loop_side([(U, "reactive"), (D, "commit"), (U, "reactive"), (D, "commit")]) == D
+  assert bend_loop_side(rl[:3]) is None                                       # three cycles are no loop yet
+  assert bend_loop_side([(R, "reactive"), (L, "reactive")] * 2) is None      # the agent alone: no side to take
+  assert bend_loop_side([(R, "dense_preop"), (L, "reactive"), (R, "dense_preop"), (F, "reactive")]) is None
+  assert bend_loop_side([(R, "dense_preop"), (U, "reactive")] * 2) is None   # not reverses of each other
+  assert bend_loop_side([(F, "dense_preop"), (B, "reactive")] * 2) is None   # translations: not a bend loop
+  assert bend_loop_side([(R, "dense_preop"), (L, "reactive"), (R, "reactive"), (L, "dense_preop")]) is None
+
+
+def test_localiser_hysteresis_holds_the_match_against_a_look_alike_until_it_clearly_wins():
+  v = views(10, seed=3)
+  mix = lambda w: np.clip(w * v[5].astype(np.float32) + (1 - w) * v[6], 0, 255).astype(np.uint8)
+  flicker = [mix(0.53), mix(0.47)] * 3            # the live frame halfway between nodes 5 and 6
+  plain, held = TopologicalLocaliser(v), TopologicalLocaliser(v, switch_margin=0.05)
+  plain.reset(5), held.reset(5)
+  assert [plain.localise(f)[0] for f in flicker] == [5, 6] * 3            # no margin: the match flips every cycle
+  assert [held.localise(f)[0] for f in flicker] == [5] * 6
+  assert held.localise(mix(0.1))[0] == 6                                 # node 6 clearly ahead: the match moves
+
+
+def test_commit_breaks_a_two_cycle_loop_by_holding_the_plans_bend_then_lets_go():
+  acts = [F] * 29 + [S]                    # every node's prior is forward: only the commit can give Right
+  on = DenseNavigator(views(30), acts, [29], NavigatorConfig(oversight=False, commit_cycles=2))
+  off = DenseNavigator(views(30), acts, [29], NavigatorConfig(oversight=False))
+  for n in (on, off):
+    for a, src in [(R, "dense_preop"), (L, "reactive"), (R, "dense_preop"), (L, "reactive")]:
+      n.record(a, src)
+  live = views(30)[3]
+  d, props = on.decide([L, R, F, U, D, B, S], live, 0)          # the agent undoes the bend again: refused
+  assert d.source == "commit" and d.action == R and props == {"commit": R}
+  assert off.decide([L, R, F, U, D, B, S], live, 0)[0].action == F   # without: the node's forward, rank 3
+  on.record(R, "commit")
+  assert on.decide([L, U, D, F, R, B, S], live, 0)[0] is None        # Right outside the top-3: not forced
+  on.record(F, "reactive")                 # the loop is broken: no new commit
+  assert on.commit is None and on.decide([L, R, F, U, D, B, S], live, 0)[0].action == F   # two cycles: let go
