@@ -22,7 +22,10 @@ def test_summarize_components_counts_proposals_acceptance_and_expert_agreement()
 
 
 def test_tiny_curve_writes_rows_that_match_an_independent_flight(tmp_path):
-  cfg = configs.load_config("experiments/hierarchy_curve.py:tiny")
+  # The errors as the command line gives them (plain dicts, not the config's ConfigDicts): the same one row.
+  cfg = configs.apply_overrides(configs.load_config("experiments/hierarchy_curve.py:tiny"),
+                                ['--config.errors=[{"kind": "random", "rates": [0.3]}]'])
+  assert isinstance(cfg.errors[0], dict)
   out = experiment.run_experiment(cfg, str(tmp_path))
   rows = json.load(open(tmp_path / "curve.json"))["rows"]
   assert [(r["error_kind"], r["error_rate"], r["method"], r["n"]) for r in rows] == [
