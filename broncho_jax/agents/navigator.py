@@ -45,6 +45,27 @@ a scope that has turned off the planned line gets the turn back, which no on-lin
             Flown (quick targets, mirrored 1.0): 1/3, as without. It never fired on RB1: while the scope
             over-turned left, the matched node ran on 67 -> 82 (the plan's later views, taken after its own left
             turns, look like the over-turned live view), so the plan's turns kept pace with the executed ones.
+Two remedies for the two-cycle left/right loop (the scope back at the same pose every two cycles, so the same
+frames give the same decisions for ever; before the off-route views it held RB1, RB4 and LB3 at mirrored 1.0,
+the matched node flipping 67/68 and the prior with it). With the off-route views and the stagnation rule's
+precedence, the small targets fly mirrored 1.0 and random 0.3 at 5/5 without either; loops still occur (cycles
+ending an A, reverse(A), A, reverse(A) run of bends: 46 of 862 at mirrored 1.0, 38 of 963 at random 0.3) and
+end with a forward (at mirrored 1.0, 9 of 14 the stagnation rule's, 5 the reactive agent's). Measured on the
+small targets (experiments/hierarchy_curve.py:small, ours only), neither raised success, so both are off:
+  switch_margin  hysteresis of the localisation: the matched node and view stay unless another in the window
+            beats their similarity on the live frame by the margin (the remedy for ViNT's closest-node
+            flicker). At 0.02: mirrored 1.0 5/5 as without, but 900 cycles in all instead of 862, view changes
+            416 instead of 394, loop cycles 71 instead of 46; random 0.3 5/5 as without, 916 cycles instead of
+            963, view changes 420 instead of 468, loop cycles 12 instead of 38. Shorter at one row, longer at
+            the other: no evidence that it helps.
+  commit_cycles  breaking the loop (`bend_loop_side`): when the last four executed actions are such a run, one
+            bend the reactive agent's and the other the strategic side's, the strategic bend is executed for
+            the next `commit_cycles` cycles whenever the reactive top-1 is its reverse and it lies inside the
+            reactive top-K. At 4: mirrored 1.0 4/5 (without: 5/5). All 16 commits were in the expert's
+            acceptable set and loop cycles fell from 46 to 19, RB1 144 cycles instead of 151; but RB4, from its
+            first commit (step 100) on, flew another path into a wrong branch (step 210, max generation 4 of 5).
+            Random 0.3 5/5 as without: one commit (RB1, step 62, not acceptable), the other flights unchanged
+            (their loops were the reactive agent's own, which the rule leaves alone).
 Each part is an option (`NavigatorConfig`) so an ablation can switch it off. `decide` returns (a Decision or
 None when the reactive agent and the paper's rules should decide the cycle, the proposals made this cycle by
 component) so the caller's decision log can count who proposed what. Numpy and rank-0 leaves only.
