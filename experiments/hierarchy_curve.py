@@ -20,9 +20,8 @@ VARIANTS = {
     # load of about 7.5 (per flight 6-292 s; the last six, on a quieter machine, 6-8 s each), so well inside 20
     # minutes when idle (the quick variant: 247 s for 12 flights of three); again 1508 s at 5f6a913 under a load
     # of 8-13 (ours' first flight, which builds the route maps, 369 s; its later ones 30-79 s). Mirrored runs first
-    # and at 1.0 only
-    # (0.5 dropped to fit the budget): it is the row the strategic side has the hardest time with, and a run
-    # cut short keeps the rows it finished.
+    # and at 1.0 only (0.5 dropped to fit the budget): it is the row the strategic side has the hardest time with,
+    # and a run cut short keeps the rows it finished.
     "small": {"targets": ["RB1", "RB4", "RB10", "LB3", "LB9"], "max_steps": 300,
               "errors": [("mirrored", [1.0]), ("random", [0.3, 0.1, 0.5, 0.2, 0.4])]},
     # A third of small's work (three targets, four rows) for a CPU shared with a training job.
