@@ -51,21 +51,23 @@ the matched node flipping 67/68 and the prior with it). With the off-route views
 precedence, the small targets fly mirrored 1.0 and random 0.3 at 5/5 without either; loops still occur (cycles
 ending an A, reverse(A), A, reverse(A) run of bends: 46 of 862 at mirrored 1.0, 38 of 963 at random 0.3) and
 end with a forward (at mirrored 1.0, 9 of 14 the stagnation rule's, 5 the reactive agent's). Measured on the
-small targets (experiments/hierarchy_curve.py:small, ours only), neither raised success, so both are off:
-  switch_margin  hysteresis of the localisation: the matched node and view stay unless another in the window
-            beats their similarity on the live frame by the margin (the remedy for ViNT's closest-node
-            flicker). At 0.02: mirrored 1.0 5/5 as without, but 900 cycles in all instead of 862, view changes
-            416 instead of 394, loop cycles 71 instead of 46; random 0.3 5/5 as without, 916 cycles instead of
-            963, view changes 420 instead of 468, loop cycles 12 instead of 38. Shorter at one row, longer at
-            the other: no evidence that it helps.
-  commit_cycles  breaking the loop (`bend_loop_side`): when the last four executed actions are such a run, one
-            bend the reactive agent's and the other the strategic side's, the strategic bend is executed for
-            the next `commit_cycles` cycles whenever the reactive top-1 is its reverse and it lies inside the
-            reactive top-K. At 4: mirrored 1.0 4/5 (without: 5/5). All 16 commits were in the expert's
-            acceptable set and loop cycles fell from 46 to 19, RB1 144 cycles instead of 151; but RB4, from its
-            first commit (step 100) on, flew another path into a wrong branch (step 210, max generation 4 of 5).
-            Random 0.3 5/5 as without: one commit (RB1, step 62, not acceptable), the other flights unchanged
-            (their loops were the reactive agent's own, which the rule leaves alone).
+small targets (experiments/hierarchy_curve.py:small, ours only; successes of 5, without -> with):
+  switch_margin  (on, 0.02) hysteresis of the localisation: the matched node and view stay unless another in
+            the window beats their similarity on the live frame by the margin (the remedy for ViNT's
+            closest-node flicker). Random 0.5: 3 -> 5 (cycles 1135 -> 1104, loop cycles 39 -> 17); random 0.4:
+            4 -> 4 (loop cycles 18 -> 14); random 0.3: 5 -> 5 (cycles 963 -> 916, view changes 468 -> 420,
+            loop cycles 38 -> 12); random 0.2: 5 -> 5 (loop cycles 8 with); mirrored 1.0: 5 -> 5 but longer
+            (cycles 862 -> 900, view changes 394 -> 416, loop cycles 46 -> 71). Five targets a row: two
+            successes gained, none lost, is weak evidence; it is kept because it lost nothing.
+  commit_cycles  (off, 0) breaking the loop (`bend_loop_side`): when the last four executed actions are such a
+            run, one bend the reactive agent's and the other the strategic side's, the strategic bend is
+            executed for the next `commit_cycles` cycles whenever the reactive top-1 is its reverse and it lies
+            inside the reactive top-K. At 4 (without hysteresis): mirrored 1.0 5 -> 4. All 16 commits were in
+            the expert's acceptable set and loop cycles fell from 46 to 19, RB1 144 cycles instead of 151; but
+            RB4, from its first commit (step 100) on, flew another path into a wrong branch (step 210, max
+            generation 4 of 5). Random 0.4: 4 -> 5; random 0.5: 3 -> 3; random 0.3: 5 -> 5 (one commit, RB1,
+            not acceptable; the other flights unchanged: their loops were the reactive agent's own, which the
+            rule leaves alone); random 0.2: 5 -> 5. One gained, one lost: no evidence that it helps.
 Each part is an option (`NavigatorConfig`) so an ablation can switch it off. `decide` returns (a Decision or
 None when the reactive agent and the paper's rules should decide the cycle, the proposals made this cycle by
 component) so the caller's decision log can count who proposed what. Numpy and rank-0 leaves only.
@@ -104,7 +106,7 @@ class NavigatorConfig:
   heading: bool = False
   heading_lookahead: int = 2      # the plan's turns a little ahead count: a turn is due before its node
   heading_margin: int = 2         # steps; one step of slack for the localiser's node jitter
-  switch_margin: float = 0.0      # hysteresis: a new node/view must beat the current one's similarity by this
+  switch_margin: float = 0.02     # hysteresis: a new node/view must beat the current one's similarity by this
   commit_cycles: int = 0          # on a two-cycle bend loop, hold the strategic side's bend this many cycles
 
 
