@@ -18,8 +18,9 @@ VARIANTS = {
     # One target per lobe (right upper, middle, lower; left upper, lower), fixed before any row was flown.
     # Six rows x three methods = 18 batched flights of five scopes: 1426 s measured on the 2-core CPU under a
     # load of about 7.5 (per flight 6-292 s; the last six, on a quieter machine, 6-8 s each), so well inside 20
-    # minutes when idle (the quick variant: 247 s for 12 flights of three); again 1508 s at 5f6a913 under a load
-    # of 8-13 (ours' first flight, which builds the route maps, 369 s; its later ones 30-79 s). Mirrored runs first
+    # minutes when idle (the quick variant: 247 s for 12 flights of three); 1508 s at 5f6a913 under a load of
+    # 8-13 (ours' first flight, which builds the route maps, 369 s; its later ones 30-79 s) and 673 s at 8780a93
+    # under a load of 4-6.4 (ours' first flight 113 s, the XLA cache warm). Mirrored runs first
     # and at 1.0 only (0.5 dropped to fit the budget): it is the row the strategic side has the hardest time with,
     # and a run cut short keeps the rows it finished.
     "small": {"targets": ["RB1", "RB4", "RB10", "LB3", "LB9"], "max_steps": 300,

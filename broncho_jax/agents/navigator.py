@@ -56,9 +56,10 @@ small targets (experiments/hierarchy_curve.py:small, ours only; successes of 5, 
             the window beats their similarity on the live frame by the margin (the remedy for ViNT's
             closest-node flicker). Random 0.5: 3 -> 5 (cycles 1135 -> 1104, loop cycles 39 -> 17); random 0.4:
             4 -> 4 (loop cycles 18 -> 14); random 0.3: 5 -> 5 (cycles 963 -> 916, view changes 468 -> 420,
-            loop cycles 38 -> 12); random 0.2: 5 -> 5 (loop cycles 8 with); mirrored 1.0: 5 -> 5 but longer
-            (cycles 862 -> 900, view changes 394 -> 416, loop cycles 46 -> 71). Five targets a row: two
-            successes gained, none lost, is weak evidence; it is kept because it lost nothing.
+            loop cycles 38 -> 12); random 0.2: 5 -> 5 (loop cycles 8 with); random 0.1: 5 -> 5 (the full
+            curve, 8780a93); mirrored 1.0: 5 -> 5 but longer (cycles 862 -> 900, view changes 394 -> 416, loop
+            cycles 46 -> 71). Five targets a row: two successes gained, none lost, is weak evidence; it is kept
+            because it lost nothing.
   commit_cycles  (off, 0) breaking the loop (`bend_loop_side`): when the last four executed actions are such a
             run, one bend the reactive agent's and the other the strategic side's, the strategic bend is
             executed for the next `commit_cycles` cycles whenever the reactive top-1 is its reverse and it lies
