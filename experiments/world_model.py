@@ -36,7 +36,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # Model: every DiTConfig field. latent_shape is read from the VAE run (left empty here); the window length
   # h+1+K must fit max_frames. action_drop_prob: IRASim trains 10% of windows without actions.
   horizon = {"paper": 15, "small": 5, "tiny": 2}[variant]
-  c.model = ml_collections.ConfigDict(dit_model.dit_config(variant, max_frames=horizon + 1).to_dict())
+  # The warp prior's schedule fields are left out: the dit task fills them from `diffusion` below.
+  c.model = ml_collections.ConfigDict({k: v for k, v in dit_model.dit_config(variant, max_frames=horizon + 1)
+                                       .to_dict().items() if not k.startswith("warp_") or k == "warp_prior"})
   c.model.latent_shape = []
   c.model.vae_workdir = a["vae_workdir"]
   c.model.action_drop_prob = 0.1 if variant == "paper" else 0.0
@@ -44,6 +46,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # 0.02 the small CPU run (600 steps) learned to ignore its actions (shuffled-action val loss within 0.1%);
   # at 1.0 the same run's shuffled-action loss was clearly higher.
   c.model.action_embed_std = 1.0
+  # warp_prior (off): predict each future latent as the shift-last warp of the last context latent plus a
+  # learned correction (models/warp_prior.py), so the untrained model already rolls out the geometry. Train it
+  # with loss_space "x0": the epsilon loss weights a clean-latent error by SNR(t) (diffusion.x0_loss says why).
+  c.model.loss_space = "eps"
 
   # Diffusion: Ho et al.'s linear schedule (IRASim's), epsilon prediction.
   c.diffusion = ml_collections.ConfigDict({"num_timesteps": 1000, "beta_start": 1e-4, "beta_end": 0.02})

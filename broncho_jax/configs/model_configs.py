@@ -242,10 +242,21 @@ class DiTConfig:
   # few percent of the conditioning and, behind zero-initialised adaLN, take long to matter. Short runs use ~1.
   action_embed_std: float = 0.02
   dtype: str = "float32"     # compute dtype; the predicted noise comes back float32
+  # Off by default. On: the network's output on each future frame is a correction to the shift-last warp of
+  # the last context frame's latent (models/warp_prior.py), turned into the noise the samplers expect with
+  # the diffusion schedule's alphabar -- hence the schedule here (the dit task copies config.diffusion).
+  warp_prior: bool = False
+  warp_num_timesteps: int = 1000
+  warp_beta_start: float = 1e-4
+  warp_beta_end: float = 0.02
 
   @property
   def grid(self) -> tuple[int, int]:
     return self.latent_shape[0] // self.patch, self.latent_shape[1] // self.patch
+
+  @property
+  def warp_schedule(self) -> tuple[int, float, float]:
+    return int(self.warp_num_timesteps), float(self.warp_beta_start), float(self.warp_beta_end)
 
   def validate(self) -> "DiTConfig":
     h, w, _ = self.latent_shape
@@ -257,6 +268,8 @@ class DiTConfig:
       raise ValueError(f"dim {self.dim} must be divisible by 4 for the 2-D sincos embedding")
     if self.depth < 1:
       raise ValueError(f"depth must be >= 1, got {self.depth}")
+    if self.warp_prior and FRAME_HEIGHT % h:
+      raise ValueError(f"warp_prior needs a latent grid dividing the {FRAME_HEIGHT}-row frame, got {h} rows")
     return self
 
   @classmethod

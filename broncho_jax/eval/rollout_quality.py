@@ -25,26 +25,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from broncho_jax.actions import BEND_STEP_DEG, MOTION_ACTIONS, TRANSLATION_STEP_MM, Action
+from broncho_jax.actions import MOTION_ACTIONS, TRANSLATION_STEP_MM, Action
 from broncho_jax.metrics import lpips as lpips_lib
 from broncho_jax.metrics.ssim import ssim_batch
+from broncho_jax.models.warp_prior import ZOOM_DEPTH_MM, bend_rotation   # shared with the DiT's prior
 from broncho_jax.sim import camera as camera_lib, image_ops, kinematics
 
 MOTIONS = np.asarray([int(a) for a in MOTION_ACTIONS], np.int32)
-# A typical distance to the wall in view along the scope's axis: lumens of 3-9 mm diameter seen at grazing
-# angles put most of the frame at 10-20 mm. Only the zoom baseline uses it.
-ZOOM_DEPTH_MM = 15.0
 METRICS = ("psnr", "ssim", "lpips")
-
-
-def bend_rotation(action: int, steps: int) -> np.ndarray:
-  """new-camera-in-old-camera rotation after `steps` bends (sim/kinematics.py: RIGHT + about camera y, UP +
-  about camera x, composed on the right of world_from_camera)."""
-  a = np.deg2rad(BEND_STEP_DEG * steps * (1.0 if action in (Action.RIGHT, Action.UP) else -1.0))
-  c, s = np.cos(a), np.sin(a)
-  if action in (Action.LEFT, Action.RIGHT):
-    return np.asarray([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-  return np.asarray([[1, 0, 0], [0, c, -s], [0, s, c]])
 
 
 def source_coordinates(action: int, steps: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
@@ -91,15 +79,25 @@ def action_windows(flown, n_states: int, horizon: int, *, seed: int = 0) -> tupl
   pos = np.repeat(rec["position"][idx[:, 0], idx[:, 1]], len(MOTIONS), 0)
   rot = np.repeat(rec["rotation"][idx[:, 0], idx[:, 1]], len(MOTIONS), 0)
   actions = np.tile(MOTIONS, n_states)
-  state = jax.vmap(kinematics.initial_state)(jnp.asarray(pos), jnp.asarray(rot))
-  poses_p, poses_r = [pos], [rot]
-  for _ in range(horizon):   # K kinematic steps of every window at once (geometry only, cheap)
-    state, _ = kinematics.step_scopes(flown.env.scene, state, jnp.asarray(actions), flown.env.cfg.scope)
-    poses_p.append(np.asarray(state.position))
-    poses_r.append(np.asarray(state.rotation))
-  p, r = np.stack(poses_p, 1), np.stack(poses_r, 1)          # (W, K+1, ...)
+  p, r = held_poses(flown.env, pos, rot, actions, horizon)
   frames = render_poses(flown.env, p.reshape(-1, 3), r.reshape(-1, 3, 3), seed)
   return frames.reshape(p.shape[:2] + frames.shape[1:]), actions
+
+
+def held_poses(env, positions_Nx3: np.ndarray, rotations_Nx3x3: np.ndarray, actions: np.ndarray, horizon: int
+               ) -> tuple[np.ndarray, np.ndarray]:
+  """(positions (N, K+1, 3), rotations (N, K+1, 3, 3)): each start pose, then the env's own kinematics (walls
+  included) under its action (N,) held K steps, or its plan (N, K). The bend state starts straight, as a flown
+  state's records do not carry it (5 bends of 9 deg stay far inside the [-210, 130] deg range)."""
+  actions = np.asarray(actions, np.int32)
+  plans = actions if actions.ndim == 2 else np.repeat(actions[:, None], horizon, 1)
+  state = jax.vmap(kinematics.initial_state)(jnp.asarray(positions_Nx3), jnp.asarray(rotations_Nx3x3))
+  poses_p, poses_r = [np.asarray(positions_Nx3)], [np.asarray(rotations_Nx3x3)]
+  for j in range(horizon):   # K kinematic steps of every pose at once (geometry only, cheap)
+    state, _ = kinematics.step_scopes(env.scene, state, jnp.asarray(plans[:, j]), env.cfg.scope)
+    poses_p.append(np.asarray(state.position))
+    poses_r.append(np.asarray(state.rotation))
+  return np.stack(poses_p, 1), np.stack(poses_r, 1)
 
 
 # ------------------------------------------------------------------------------------------ scoring

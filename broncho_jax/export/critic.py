@@ -25,7 +25,7 @@ from broncho_jax.models import dit as dit_lib, vae as vae_lib
 from broncho_jax.formats import bundle as bundle_lib
 from broncho_jax.formats.bundle import path_name
 from broncho_jax.train import restore
-from broncho_jax.train.tasks.world_model import make_schedule
+from broncho_jax.train.tasks.world_model import dit_model_config, make_schedule
 
 logger = logging.getLogger(__name__)
 
@@ -67,9 +67,7 @@ def params_from_configs(vae_config, wm_config, *, seed: int = 0, net: str = "ale
   `abstract`: shapes only (jax.ShapeDtypeStruct leaves), for lowering and cost analysis without the memory.
   """
   vcfg = vae_lib.VAEConfig.from_dict(vae_config.model)
-  m = wm_config.model.to_dict()
-  m["latent_shape"] = vcfg.latent_shape
-  dcfg = dit_lib.DiTConfig.from_dict(m)
+  dcfg = dit_model_config(wm_config, vcfg.latent_shape)
   build = lambda: (vae_lib.VAE(vcfg, rngs=nnx.Rngs(seed)), dit_lib.DiT(dcfg, rngs=nnx.Rngs(seed + 1)))  # noqa: E731
   vae_model, dit_model = nnx.eval_shape(build) if abstract else build()
   if lpips is None:

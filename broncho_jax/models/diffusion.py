@@ -99,6 +99,18 @@ def epsilon_loss(eps_pred: jax.Array, eps: jax.Array, n_context: int, per_exampl
   return per if per_example else jnp.mean(per)
 
 
+def x0_loss(schedule: Schedule, x: jax.Array, t_BxF: jax.Array, eps_pred: jax.Array, x0: jax.Array,
+            n_context: int) -> jax.Array:
+  """Mean squared error of the clean latent implied by the predicted noise, x0 = (x_t - sqrt(1 - abar) eps) /
+  sqrt(abar), over the future frames: the epsilon loss reweighted by 1 / SNR(t). Epsilon MSE weights an x0
+  error by SNR(t) = abar / (1 - abar) (1e4 at t = 1, 4e-5 at t = T), so a model whose output is a clean-latent
+  correction (dit's warp_prior) would learn only the nearly clean steps; this weights every t alike."""
+  abar = _bcast(schedule.alphas_cumprod[t_BxF[:, n_context:]], x[:, n_context:])
+  pred = (x[:, n_context:] - jnp.sqrt(1.0 - abar) * eps_pred[:, n_context:]) / jnp.sqrt(abar)
+  err = jnp.square(pred - x0[:, n_context:]).astype(jnp.float32)
+  return jnp.mean(err)
+
+
 def _initial_window(x_context: jax.Array, n_future: int, key: jax.Array, schedule: Schedule
                     ) -> tuple[jax.Array, int]:
   """(clean context followed by x_T ~ N(0, I) future frames, number of context frames)."""

@@ -33,7 +33,8 @@ import numpy as np
 from flax import nnx
 
 from broncho_jax.actions import NUM_ACTIONS
-from broncho_jax.models import layers
+from broncho_jax.constants import FRAME_HEIGHT
+from broncho_jax.models import layers, warp_prior
 from broncho_jax.configs.model_configs import DiTConfig, dit_config  # noqa: F401  (re-exported: configs live apart from flax)
 
 NO_ACTION = NUM_ACTIONS   # the action id of context frames (and of dropped actions in training)
@@ -193,8 +194,20 @@ def frame_actions(actions_BxK: jax.Array, n_frames: int) -> jax.Array:
 
 
 def apply(model: DiT, z_BxF: jax.Array, t_BxF: jax.Array, actions_BxK: jax.Array) -> jax.Array:
-  """The model as the samplers' `ModelFn`: actions are the K future frames' actions."""
-  return model(z_BxF, t_BxF, frame_actions(actions_BxK, z_BxF.shape[1]))
+  """The model as the samplers' `ModelFn`: actions are the K future frames' actions.
+
+  With `warp_prior` the network's output is read as a correction to the shift-last warp of the last (clean)
+  context frame (models/warp_prior.py) and returned as noise, so samplers, the critic and export see an
+  ordinary epsilon model. Here, not in `DiT.__call__`: only the caller knows K (dropped actions are NO_ACTION,
+  like context frames); a dropped action warps as the identity (copy-last)."""
+  out = model(z_BxF, t_BxF, frame_actions(actions_BxK, z_BxF.shape[1]))
+  cfg = model.config
+  if not cfg.warp_prior:
+    return out
+  k = actions_BxK.shape[1]
+  last = z_BxF[:, -k - 1].astype(jnp.float32)
+  prior = warp_prior.warp_latents(last, actions_BxK, FRAME_HEIGHT / cfg.latent_shape[0])
+  return warp_prior.eps_from_residual(z_BxF.astype(jnp.float32), t_BxF, out, prior, cfg.warp_schedule)
 
 
 def make_model_fn(graphdef: nnx.GraphDef, *state):

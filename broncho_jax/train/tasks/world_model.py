@@ -138,6 +138,16 @@ def latent_windows(vae_workdir: str, path: str, split: str, context: int, horizo
   return wmi.LatentWindows(latents=latents, latents_mirrored=flipped, frames=frames)
 
 
+def dit_model_config(config, latent_shape) -> dit_lib.DiTConfig:
+  """The DiTConfig of a `dit` experiment config: its model section, the latent shape, and the diffusion
+  schedule (the warp prior converts its clean-latent output to noise with it, so the two cannot differ)."""
+  m = dict(config.model.to_dict(), latent_shape=tuple(latent_shape))
+  d = config.diffusion
+  m.update(warp_num_timesteps=int(d.num_timesteps), warp_beta_start=float(d.beta_start),
+           warp_beta_end=float(d.beta_end))
+  return dit_lib.DiTConfig.from_dict(m)
+
+
 def make_schedule(config) -> diffusion.Schedule:
   d = config.diffusion
   return diffusion.linear_schedule(int(d.num_timesteps), float(d.beta_start), float(d.beta_end))
@@ -146,11 +156,15 @@ def make_schedule(config) -> diffusion.Schedule:
 class DiTTask:
   name = "dit"
   action_drop_prob = 0.0
+  loss_space = "eps"
   schedule = None
 
   def build_model(self, config, rngs: nnx.Rngs) -> nnx.Module:
     self.schedule = make_schedule(config)
     self.action_drop_prob = float(config.model.get("action_drop_prob", 0.0))
+    self.loss_space = str(config.model.get("loss_space", "eps"))
+    if self.loss_space not in ("eps", "x0"):
+      raise ValueError(f"config.model.loss_space must be 'eps' or 'x0', got {self.loss_space!r}")
     m = config.model.to_dict()
     if m.get("vae_workdir"):
       shape = vae_latent_shape(m["vae_workdir"])
@@ -159,7 +173,7 @@ class DiTTask:
       m["latent_shape"] = shape
     elif not m.get("latent_shape"):
       raise ValueError("set config.model.vae_workdir (or latent_shape for a model without data)")
-    return dit_lib.DiT(dit_lib.DiTConfig.from_dict(m), rngs=rngs)
+    return dit_lib.DiT(dit_model_config(config, m["latent_shape"]), rngs=rngs)
 
   def loss(self, model, batch, rng, train: bool):
     del train
@@ -170,8 +184,10 @@ class DiTTask:
     drop = jax.random.uniform(k_drop, (z.shape[0], 1)) < self.action_drop_prob
     actions = jnp.where(drop, dit_lib.NO_ACTION, actions)
     x, t_frames, eps = diffusion.noised_window(self.schedule, z, n_context, k_noise)
-    loss = diffusion.epsilon_loss(dit_lib.apply(model, x, t_frames, actions), eps, n_context)
-    return loss, {}
+    eps_pred = dit_lib.apply(model, x, t_frames, actions)
+    if self.loss_space == "x0":
+      return diffusion.x0_loss(self.schedule, x, t_frames, eps_pred, z, n_context), {}
+    return diffusion.epsilon_loss(eps_pred, eps, n_context), {}
 
   def eval_outputs(self, model, batch) -> dict:
     """Per-window epsilon loss at the batch's fixed noise and timesteps, with true and with swapped actions."""
