@@ -38,13 +38,19 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   # Rollouts: n_states flown states x 6 motions held `horizon` steps (capped at the DiT's trained K).
   c.rollout = ml_collections.ConfigDict({"n_states": 24, "horizon": 5, "sampler": "ddim", "ddim_steps": 4,
                                          "batch_size": 12, "seed": seed})
-  # Decisions: the critic as deployed (DDIM with ddim_steps).
-  c.decisions = ml_collections.ConfigDict({"n": 100, "seed": seed, "ddim_steps": 4})
-  # DDPM (T = 1000 denoising steps per decision) is the cost here: ~1000x a DDIM-1 decision, so a subset.
+  # Decisions: the critic as deployed (DDIM with ddim_steps); ceilings: the same rule on the candidates'
+  # rendered true futures and on shift_last (eval/decision_ceiling.py; seconds of rendering and LPIPS).
+  # plan: the candidates' K-step action sequences, "held" (the first action K times) or "then_forward".
+  # ceiling_plans: the plans whose ceilings are measured (each costs a render of every candidate's future).
+  c.decisions = ml_collections.ConfigDict({"n": 100, "seed": seed, "ddim_steps": 4, "ceilings": True,
+                                           "plan": "held", "ceiling_plans": ["held", "then_forward"]})
+  # DDPM (T = 1000 denoising steps per decision) is the cost here: ~1000x a DDIM-1 decision, so a subset;
+  # n = 0 skips the section.
   c.agreement = ml_collections.ConfigDict({"n": 24, "ddim_steps": [1, 2, 4, 8, 16, 32], "threshold": 0.95})
   if variant == "tiny":
     c.world.targets, c.world.max_steps = ["RB1", "LB10"], 250
     c.rollout.n_states, c.rollout.batch_size = 2, 6
     c.decisions.n = 6
+    c.decisions.ceiling_plans = ["held"]
     c.agreement.n, c.agreement.ddim_steps = 2, [1, 2]
   return c

@@ -6,10 +6,14 @@ critic is, in one command -> W/critic_quality.json and W/critic_quality_grid.png
   decisions      -- accuracy on the decision set (eval/decision_set.py: forward vs another motion, one
                     acceptable; always-forward and a coin score 0.5 by construction) of the critic as
                     deployed (DDIM, `decisions.ddim_steps`), always-forward, random, and, with a reactive
-                    run or bundle, the reactive agent's preference between the two candidates;
+                    run or bundle, the reactive agent's preference between the two candidates; with
+                    `decisions.ceilings`, the critic's rule on the candidates' true rendered futures
+                    (`true_future`: the ceiling of any world model under that rule) and on shift_last, with
+                    other rules and horizons under `ceilings` (eval/decision_ceiling.py);
   ddim_agreement -- over the first `agreement.n` decisions, the fraction where DDIM with k steps picks what
                     the paper's DDPM chain (all T steps, same key) picks, per k; `default` is the smallest k
-                    reaching `agreement.threshold` (else the best k, with meets_threshold false).
+                    reaching `agreement.threshold` (else the best k, with meets_threshold false);
+                    `agreement.n=0` skips it.
 Candidates hold their action for the rollout horizon (the critic's plan length), as in eval/critic_eval.py.
 Without trained runs the critic is a fresh init of the variant (`weights: random init`): the pipeline runs,
 the figures mean nothing, and the JSON says so.
@@ -28,7 +32,7 @@ import numpy as np
 from flax import nnx
 
 from broncho_jax.agents.critic import Critic, CriticParams, rank_candidates
-from broncho_jax.eval import decision_set as ds_lib, rollout_quality as rq
+from broncho_jax.eval import decision_ceiling as dc, decision_set as ds_lib, rollout_quality as rq
 from broncho_jax.models import diffusion, dit as dit_lib
 
 RESULT_FILE, GRID_FILE = "critic_quality.json", "critic_quality_grid.png"
@@ -94,13 +98,15 @@ def _batched_best(params: CriticParams, hist_NxPxHxWx3, cands_NxCxS, goal_NxHxWx
 
 
 def critic_picks(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, limit: int | None = None, *,
-                 sampler: str | None = None, ddim_steps: int | None = None, batch: int = 8) -> np.ndarray:
-  """Column (0/1) of the critic's pick per decision; candidates hold their action for `horizon` steps.
-  `sampler` / `ddim_steps` default to the critic's own; decisions go `batch` at a time (the last padded)."""
+                 sampler: str | None = None, ddim_steps: int | None = None, batch: int = 8,
+                 plan: str = "held") -> np.ndarray:
+  """Column (0/1) of the critic's pick per decision; candidates are `horizon`-step plans of their first action
+  (decision_ceiling.candidate_plans: held, or then forward). `sampler` / `ddim_steps` default to the critic's
+  own; decisions go `batch` at a time (the last padded)."""
   n = len(ds) if limit is None else min(int(limit), len(ds))
   batch = min(batch, n)   # a padded row costs as much as a real one (the DDPM chain: T model calls)
   hist = ds.history[:n, -critic.context_frames:]
-  cands = np.repeat(ds.candidates[:n, :, None], horizon, axis=2).astype(np.int32)
+  cands = dc.candidate_plans(ds.candidates[:n], horizon, plan)
   goal = ds.goal[:n]
   picks = []
   for s in range(0, n, batch):
@@ -132,14 +138,14 @@ def preference_picks(logits_Nx7: np.ndarray, candidates_Nx2: np.ndarray) -> np.n
   return np.argmax(np.take_along_axis(np.asarray(logits_Nx7), candidates_Nx2, axis=1), axis=1).astype(np.int32)
 
 
-def agreement_section(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, cfg) -> dict:
+def agreement_section(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, cfg, plan: str = "held") -> dict:
   n = min(int(cfg.n), len(ds))
   t0 = time.perf_counter()
-  ddpm = critic_picks(critic, ds, horizon, n, sampler="ddpm")
+  ddpm = critic_picks(critic, ds, horizon, n, sampler="ddpm", plan=plan)
   out: dict[str, Any] = {"n": n, "ddpm_seconds_per_decision": (time.perf_counter() - t0) / max(n, 1),
                          "ddpm_accuracy": float(np.mean(ddpm == ds.good[:n]))}
   for k in cfg.ddim_steps:
-    picks = critic_picks(critic, ds, horizon, n, sampler="ddim", ddim_steps=int(k))
+    picks = critic_picks(critic, ds, horizon, n, sampler="ddim", ddim_steps=int(k), plan=plan)
     out[str(int(k))] = float(np.mean(picks == ddpm))
   ks = [int(k) for k in cfg.ddim_steps]
   passing = [k for k in ks if out[str(k)] >= float(cfg.threshold)]
@@ -186,20 +192,29 @@ def run(config, workdir: str, flown: ds_lib.HeldoutFlights | None = None) -> dic
     p = int(policies.policy_logits(config.reactive)[1])
   ds = ds_lib.draw_decisions(flown, int(config.decisions.n), seed=int(config.decisions.seed),
                              history=max(p, critic.context_frames - 1))
-  picks = critic_picks(critic, ds, horizon)
+  plan = str(config.decisions.get("plan", "held"))
+  picks = critic_picks(critic, ds, horizon, plan=plan)
   dec: dict[str, Any] = {"n": len(ds), "critic": ds_lib.accuracy(ds, picks)["accuracy"],
                          "always_forward": ds_lib.accuracy(ds, ds_lib.always_forward_picks(ds))["accuracy"],
                          "random": 0.5, "reactive_top1": None, "critic_detail": ds_lib.accuracy(ds, picks),
-                         "critic_ddim_steps": critic.ddim_steps, "categories": ds_lib.category_counts(ds),
+                         "critic_ddim_steps": critic.ddim_steps, "plan": plan,
+                         "categories": ds_lib.category_counts(ds),
                          "random_note": "expected accuracy of a coin: every decision has one acceptable candidate "
                                         "of two"}
   if config.reactive:
     rp = reactive_picks(config.reactive, ds)
     dec["reactive_top1"] = ds_lib.accuracy(ds, rp)["accuracy"]
     dec["reactive_detail"] = ds_lib.accuracy(ds, rp)
+  if config.decisions.get("ceilings", True):
+    # The critic's rule on futures no world model has to guess (eval/decision_ceiling.py): what accuracy any
+    # model could reach under LPIPS-to-subgoal ranking, and what the geometric baseline reaches.
+    ceil = dc.ceiling_section(critic, flown.env, ds, horizon, int(config.decisions.seed), plan=plan,
+                              plans=tuple(config.decisions.get("ceiling_plans", dc.PLANS)))
+    dec.update(true_future=ceil.pop("true_future"), shift_last=ceil.pop("shift_last"), ceilings=ceil)
   result["decisions"] = dec
   write()
-  result["ddim_agreement"] = agreement_section(critic, ds, horizon, config.agreement)
+  if int(config.agreement.n) > 0:   # 0 skips the DDPM chain (T model calls per decision), the slow part
+    result["ddim_agreement"] = agreement_section(critic, ds, horizon, config.agreement, plan=plan)
   result["seconds"] = round(time.time() - t0, 1)
   write()
   return result

@@ -45,6 +45,8 @@ class DecisionSet:
   acceptable: np.ndarray     # (N, 7) bool oracle's set at the state
   categories: np.ndarray     # (N, 3) bool membership in CATEGORIES
   source: dict               # tree seed, targets, flight seed, epsilon
+  position: np.ndarray | None = None   # (N, 3) mm: the decision's tip pose (candidates' true futures start here)
+  rotation: np.ndarray | None = None   # (N, 3, 3) world_from_camera
 
   def __len__(self) -> int:
     return len(self.good)
@@ -153,7 +155,7 @@ def draw_decisions(flown: HeldoutFlights, n: int, *, seed: int = 0, history: int
   goals = np.stack([env.subgoal_views(targets[b])[int(rec["subgoal"][b, t])] for b, t in zip(bi, ti)])
   return DecisionSet(history=frames, goal=goals, candidates=np.asarray(cands, np.int32),
                      good=np.asarray(good, np.int32), acceptable=acc, categories=cats[bi, ti],
-                     source=dict(flown.source, decision_seed=int(seed)))
+                     source=dict(flown.source, decision_seed=int(seed)), position=pos[bi, ti], rotation=rot[bi, ti])
 
 
 def env_frame_shape(cfg: env_lib.EnvConfig) -> tuple[int, int, int]:
@@ -161,12 +163,14 @@ def env_frame_shape(cfg: env_lib.EnvConfig) -> tuple[int, int, int]:
 
 
 def render_poses(env: env_lib.BronchoEnv, positions: np.ndarray, rotations: np.ndarray, seed: int,
-            batch: int = 64) -> np.ndarray:
-  """Real-style frames of poses, in fixed-size batches (one compile), keys folded from the seed."""
+            batch: int = 64, style: str = "real") -> np.ndarray:
+  """Frames of poses (real style, or the subgoals' virtual style), in fixed-size batches (one compile), keys
+  folded from the seed."""
   base = jax.random.fold_in(jax.random.key(int(seed)), zlib.crc32(b"decision_frames") & 0x7FFFFFFF)
   keys = jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(len(positions)))
-  return render.render_chunked(env.scene, positions, rotations, env.appearance, keys, None, env.carina,
-                               chunk=batch, cfg=env.cfg.render, style="real")
+  params = env.appearance if style == "real" else env.virtual_appearance
+  return render.render_chunked(env.scene, positions, rotations, params, keys, None, env.carina,
+                               chunk=batch, cfg=env.cfg.render, style=style)
 
 
 # ------------------------------------------------------------------------------------------ scoring

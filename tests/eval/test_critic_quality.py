@@ -11,10 +11,10 @@ import pytest
 from broncho_jax import configs
 from broncho_jax.actions import Action
 from broncho_jax.agents import critic as critic_lib
-from broncho_jax.eval import critic_quality, decision_set as ds_lib
+from broncho_jax.eval import critic_quality, decision_ceiling, decision_set as ds_lib
 from broncho_jax.export import critic as critic_export
 from broncho_jax.metrics import lpips as lpips_lib
-from broncho_jax.models import diffusion, dit as dit_lib
+from broncho_jax.models import diffusion, dit as dit_lib, warp_prior
 
 
 @pytest.fixture(scope="module")
@@ -78,10 +78,38 @@ def test_critic_quality_json_end_to_end(config, flown, tmp_path):
   dec = on_disk["decisions"]
   assert dec["always_forward"] == 0.5 and dec["random"] == 0.5 and 0.0 <= dec["critic"] <= 1.0
   assert dec["reactive_top1"] is None
+  # The ceilings: the rule on true futures and on shift_last, per plan and source, every horizon's rule.
+  assert 0.0 <= dec["true_future"] <= 1.0 and 0.0 <= dec["shift_last"] <= 1.0
+  rules = dec["ceilings"]["rules"]
+  assert set(rules) == {"held"} and set(rules["held"]) == set(decision_ceiling.SOURCES)
+  assert dec["true_future"] == rules["held"]["true_future"]["final_lpips"]["accuracy"]
+  assert {"lpips_at_1", "lpips_at_2", "min_lpips", "final_ssim"} <= set(rules["held"]["shift_last"])
   agree = on_disk["ddim_agreement"]
   assert agree["default"] in (1, 2) and all(0.0 <= agree[k] <= 1.0 for k in ("1", "2"))
   assert on_disk["weights"] == "random init"
   assert os.path.getsize(tmp_path / critic_quality.GRID_FILE) > 1000
+
+
+def test_candidate_futures_follow_the_scope_kinematics(flown):
+  """Bends rotate the tip in place (R0 @ R_bend^k, sim/kinematics.py's composition on the right); in a
+  then_forward plan the advances after the bend go along the bent optical axis, at most 2 mm a step."""
+  ds = ds_lib.draw_decisions(flown, 8, seed=2)
+  held = decision_ceiling.candidate_plans(ds.candidates, 3, "held")
+  then = decision_ceiling.candidate_plans(ds.candidates, 3, "then_forward")
+  assert (held == ds.candidates[..., None]).all() and (then[..., 0] == ds.candidates).all()
+  assert (then[..., 1:] == int(Action.FORWARD)).all()
+  pos, rot = decision_ceiling.candidate_poses(flown.env, ds, held)
+  tpos, trot = decision_ceiling.candidate_poses(flown.env, ds, then)
+  bends = [(i, c) for i in range(len(ds)) for c in range(2) if ds.candidates[i, c] in (2, 3, 4, 5)]
+  assert bends
+  for i, c in bends:
+    a = int(ds.candidates[i, c])
+    for k in range(3):
+      np.testing.assert_allclose(rot[i, c, k], ds.rotation[i] @ warp_prior.bend_rotation(a, k + 1), atol=1e-4)
+      np.testing.assert_allclose(pos[i, c, k], ds.position[i], atol=1e-5)
+    step = tpos[i, c, 2] - tpos[i, c, 1]
+    assert np.linalg.norm(step) <= 2.0 + 1e-4
+    np.testing.assert_allclose(np.cross(step, trot[i, c, 1][:, 2]), 0.0, atol=1e-4)
 
 
 def _perturbed_tiny_params(lp, timesteps: int = 20):
