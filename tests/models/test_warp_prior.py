@@ -74,3 +74,20 @@ def test_x0_loss_is_the_eps_loss_weighted_by_inverse_snr():
   per = np.asarray(diffusion.epsilon_loss(eps_pred, eps, 1, per_example=True))
   want = float(np.mean(per * (1 - abar) / abar))
   assert float(diffusion.x0_loss(schedule, x, t_frames, eps_pred, z, 1)) == pytest.approx(want, rel=1e-3)
+
+
+def test_dit_task_x0_loss_of_an_untrained_warp_model_is_the_warps_error():
+  """The dit task as configured (experiments/world_model.py:tiny, warp prior, x0 loss): an untrained model's
+  clean-latent prediction is the warp itself, so its loss is the warp's mean squared error, at any noise."""
+  from broncho_jax import configs
+  from broncho_jax.train.tasks.world_model import DiTTask
+  cfg = configs.load_config("experiments/world_model.py:tiny")
+  cfg.model.latent_shape, cfg.model.warp_prior, cfg.model.loss_space = [16, 22, 4], True, "x0"
+  task = DiTTask()
+  model = task.build_model(cfg, nnx.Rngs(0))
+  z = jax.random.normal(jax.random.key(5), (2, 3, 16, 22, 4))
+  actions = jnp.asarray([[Action.RIGHT, Action.FORWARD], [Action.DOWN, Action.DOWN]])
+  # jitted (eager dispatch of the DiT's many small ops is the slow part on CPU); the weights are constants
+  loss = jax.jit(lambda: task.loss(model, {"latents": z, "actions": actions}, jax.random.key(6), True)[0])()
+  want = jnp.mean(jnp.square(warp_prior.warp_latents(z[:, 0], actions, 4.0) - z[:, 1:]))
+  assert float(loss) == pytest.approx(float(want), rel=1e-3)
