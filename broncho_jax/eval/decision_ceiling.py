@@ -1,16 +1,17 @@
 """Ceilings of the critic's rule on the decision set: how well ranking candidates by their distance to the
 subgoal view can do when the rollouts are not the world model's guesses.
 
-The critic (agents/critic.py `rank_candidates`) picks the candidate whose predicted frame at the end of the
-held action (step K) has the lower LPIPS to the subgoal's virtual view. Before a world model is blamed for a
+The critic (agents/critic.py `rank_candidates`) picks the candidate whose predicted frame at the end of its
+K-step plan has the lower LPIPS to the subgoal's virtual view. Before a world model is blamed for a
 low decision accuracy, the rule itself is measured on futures a world model could at best reproduce:
-  true_future          -- each candidate's real future: the decision's pose, the candidate held K steps
+  true_future          -- each candidate's real future: the decision's pose, the candidate's plan run
                           through the env's kinematics (eval/rollout_quality.held_poses), rendered real-style
                           like the decision set's frames: what a perfect world model gives under this rule;
   true_future_vae      -- the same frames through the critic's VAE (encode, decode): a perfect latent model;
   true_future_virtual  -- the same poses rendered in the subgoal's own virtual style: the rule without the
                           real-vs-virtual appearance gap (a diagnostic; no model predicts this);
-  shift_last           -- eval/rollout_quality's geometric baseline (the last frame warped by the motion).
+  shift_last           -- eval/rollout_quality's geometric baseline (the last frame warped by the motion;
+                          models/warp_prior.py's composed homographies, so plans of mixed actions warp too).
 Candidates are plans of K actions: the first action held (`held`, the critic's evaluation so far) or taken
 once and followed by forward (`then_forward`, `candidate_plans` says why).
 Each source is ranked by several rules on the same (N, 2, K) distances, so a rule's cost is separated from the
@@ -33,8 +34,6 @@ from broncho_jax.models import warp_prior
 SOURCES = ("true_future", "true_future_vae", "true_future_virtual", "shift_last")
 # A distinct render seed: the futures' sensor noise must not replay the decision frames' draws.
 _RENDER_SALT = 7919
-
-
 PLANS = ("held", "then_forward")
 
 
