@@ -28,7 +28,7 @@ import numpy as np
 from broncho_jax.actions import MOTION_ACTIONS, TRANSLATION_STEP_MM, Action
 from broncho_jax.metrics import lpips as lpips_lib
 from broncho_jax.metrics.ssim import ssim_batch
-from broncho_jax.models.warp_prior import ZOOM_DEPTH_MM, bend_rotation   # shared with the DiT's prior
+from broncho_jax.models.warp_prior import ZOOM_DEPTH_MM, bend_rotation, intrinsics   # shared with the DiT's prior
 from broncho_jax.sim import camera as camera_lib, image_ops, kinematics
 
 MOTIONS = np.asarray([int(a) for a in MOTION_ACTIONS], np.int32)
@@ -38,7 +38,7 @@ METRICS = ("psnr", "ssim", "lpips")
 def source_coordinates(action: int, steps: int, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
   """(rows, cols) (h, w) in the last frame that each pixel of the view after `steps` x `action` shows."""
   cam = camera_lib.scaled_camera(w, h)
-  kmat = np.asarray([[cam.fx, 0, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]])
+  kmat = intrinsics(w, h)
   yy, xx = np.mgrid[:h, :w].astype(np.float64)
   pix = np.stack([xx + 0.5, yy + 0.5, np.ones_like(xx)], -1)   # pixel centres, as the renderer's rays
   if action in (Action.FORWARD, Action.BACKWARD):

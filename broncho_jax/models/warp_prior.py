@@ -23,6 +23,7 @@ import numpy as np
 
 from broncho_jax.actions import BEND_STEP_DEG, NUM_ACTIONS, TRANSLATION_STEP_MM, Action
 from broncho_jax.constants import FRAME_HEIGHT, FRAME_WIDTH
+from broncho_jax.models import diffusion
 from broncho_jax.sim import camera as camera_lib, image_ops
 
 # A typical distance to the wall in view along the scope's axis: lumens of 3-9 mm diameter seen at grazing
@@ -97,12 +98,6 @@ def warp_latents(z_BxHxWxC: jax.Array, actions_BxK: jax.Array, stride: float) ->
   return jax.vmap(per_frame)(z_BxHxWxC, rows, cols).astype(z_BxHxWxC.dtype)
 
 
-@functools.lru_cache(maxsize=None)
-def alphas_cumprod(num_timesteps: int, beta_start: float, beta_end: float) -> np.ndarray:
-  """diffusion.linear_schedule's alphabar (float64 product, float32 table), without importing the sampler."""
-  return np.cumprod(1.0 - np.linspace(beta_start, beta_end, num_timesteps, dtype=np.float64)).astype(np.float32)
-
-
 def eps_from_residual(x_BxFx: jax.Array, t_BxF: jax.Array, residual_BxFx: jax.Array, prior_BxKx: jax.Array,
                       schedule: tuple[int, float, float]) -> jax.Array:
   """The noise a sampler expects when the network's output on the K future frames is a correction to the
@@ -110,7 +105,7 @@ def eps_from_residual(x_BxFx: jax.Array, t_BxF: jax.Array, residual_BxFx: jax.Ar
   (an untrained adaLN-Zero DiT) makes every DDIM step, and DDPM's last, land on the prior exactly. The context
   frames keep the network's output (no loss or sampler reads it)."""
   k = prior_BxKx.shape[1]
-  abar = jnp.asarray(alphas_cumprod(*schedule))[t_BxF[:, -k:]]
+  abar = diffusion.linear_schedule(*schedule).alphas_cumprod[t_BxF[:, -k:]]   # traced once, a constant
   abar = abar.reshape(abar.shape + (1,) * (x_BxFx.ndim - 2))
   x0 = prior_BxKx + residual_BxFx[:, -k:]
   eps = (x_BxFx[:, -k:] - jnp.sqrt(abar) * x0) / jnp.sqrt(1.0 - abar)
