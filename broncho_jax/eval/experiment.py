@@ -6,7 +6,9 @@ agent alone, ours = the full hierarchy, or ablations of ours) and the trial seed
 same targets with the same seeds in the same trees (`closed_loop.run_trials`, all targets of a tree batched
 in one environment), so the paired t-tests by target compare like with like. The work directory gets
 `closed_loop.json` / `closed_loop.md` (per-trial rows, mean +- SD, paired t-tests against the reference
-method), the paper-style plots, and `summary.json`.
+method), the paper-style plots, `summary.json` and `decisions.jsonl` (each hierarchy trial's per-cycle decision
+log). Every block (a method on one tree with one trial seed) is written to `trials/` when it ends, and a re-run
+in the same work directory flies only the blocks not yet there (`trial_cache.py`).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from broncho_jax.eval import closed_loop, hierarchy, metrics, plots, policies, stats
+from broncho_jax.eval import closed_loop, hierarchy, metrics, plots, policies, stats, trial_cache
 from broncho_jax.sim import airway_gen, env as env_lib, lens
 from broncho_jax.train import restore
 
@@ -142,6 +144,7 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
   critic, critic_info = load_critic(config)
   records: list[metrics.TrialRecord] = []
   skipped, sources, calls, components = [], {}, {}, {}
+  resumed, decisions = [], []   # blocks read back from <workdir>/trials; per-trial decision logs
   if "reason" in critic_info and critic_info["dit_workdir"]:  # named but not there: said beside the methods
     skipped.append(f"critic: {critic_info['reason']}")
   for tree_seed in world.tree_seeds:
@@ -153,18 +156,30 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
         if spec.kind != "expert" and not (restore.is_run_dir(source) or policies.is_bundle_dir(source)):
           skipped.append(f"{spec.name}: no trained run or bundle at {source!r}")
           continue
-        policy, history = make_method(spec, critic)
-        if world.get("lens_contamination", False) and spec.kind != "expert":
-          policy = LensContaminated(policy, int(seed))
-        t1 = time.time()
-        results = closed_loop.run_trials(tree, targets, policy, history=history, max_steps=int(config.max_steps),
-                                         seed=int(seed), keep_frames=True, cfg=_env_config(world),
-                                         start_offset_mm=float(config.get("start_offset_mm", 0.0)))
-        logging.info("%s on %s seed %s: %d trials in %.0f s", spec.name, tree.tree_id, seed, len(results),
-                     time.time() - t1)
+        block = trial_cache.block_path(workdir, spec.name, tree.tree_id, int(seed))
+        fp = trial_cache.fingerprint(spec, config, int(seed))
+        results = trial_cache.load_block(block, fp)
+        if results is not None:
+          resumed.append(os.path.basename(block))
+        else:
+          policy, history = make_method(spec, critic)
+          if world.get("lens_contamination", False) and spec.kind != "expert":
+            policy = LensContaminated(policy, int(seed))
+          t1 = time.time()
+          results = closed_loop.run_trials(tree, targets, policy, history=history,
+                                           max_steps=int(config.max_steps), seed=int(seed), keep_frames=True,
+                                           cfg=_env_config(world),
+                                           start_offset_mm=float(config.get("start_offset_mm", 0.0)))
+          logging.info("%s on %s seed %s: %d trials in %.0f s", spec.name, tree.tree_id, seed, len(results),
+                       time.time() - t1)
+          trial_cache.save_block(block, results, fp)
         nodules = _nodules(world, tree, results)
         for r in results:
           ex = r.extras
+          if "cycle_log" in ex:
+            decisions.append({"method": spec.name, "tree": tree.tree_id, "seed": int(seed), "target": r.target,
+                              "success": bool(r.success), "components": ex.get("components", {}),
+                              "cycles": ex["cycle_log"]})
           records.append(metrics.record_from_trial(
               r, spec.name, seed=int(seed), condition=f"{tree.tree_id}/seed{seed}",
               dwell_s=float(config.get("dwell_s", 3.0)), compute_s=float(ex.get("compute_s", 0.0)),
@@ -195,5 +210,7 @@ def run_experiment(config, workdir: str) -> dict[str, Any]:
       ok = c.pop("acceptable")
       c["acceptable_when_accepted"] = ok / c["accepted"] if c["accepted"] else None
   summary["components"] = components
+  summary["resumed_blocks"] = sorted(resumed)
+  summary["decision_logs"] = trial_cache.write_decision_logs(workdir, decisions) if decisions else None
   stats.write_json(os.path.join(workdir, "summary.json"), summary)
   return summary

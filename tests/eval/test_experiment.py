@@ -9,7 +9,7 @@ from broncho_jax.eval import experiment
 from tests.runtime.conftest import make_tiny_run
 
 
-def test_tiny_experiment_writes_tables_and_plots(tmp_path):
+def test_tiny_experiment_writes_tables_and_plots_and_resumes(tmp_path, monkeypatch):
   run = make_tiny_run(str(tmp_path / "run"))
   cfg = configs.load_config(f"experiments/closed_loop_phantom.py:tiny,reactive={run},gnm={tmp_path}/missing,"
                             f"dit={tmp_path}/no_world_model,vae=,max_steps=15")
@@ -28,6 +28,29 @@ def test_tiny_experiment_writes_tables_and_plots(tmp_path):
   assert out["decision_sources"]["ours"]  # the hierarchy logged where its decisions came from
   for path in out["figures"].values():
     assert os.path.getsize(path) > 1000
+  # Per-trial decision logs: one line per hierarchy trial, whose cycles re-summarise to the summary's counts
+  rows = [json.loads(line) for line in open(tmp_path / "exp" / "decisions.jsonl")]
+  assert sorted((r["method"], r["target"]) for r in rows) == [("ours", "LB10"), ("ours", "RB1")]
+  assert all(len(r["cycles"]) >= 1 and {"source", "action", "acceptable"} <= set(r["cycles"][0]) for r in rows)
+  from broncho_jax.eval.hierarchy import summarize_components
+  for comp, c in summary["components"]["ours"].items():
+    per_trial = [summarize_components(r["cycles"]).get(comp, {"accepted": 0, "proposed": 0}) for r in rows]
+    assert c["accepted"] == sum(t["accepted"] for t in per_trial) and c["proposed"] == sum(
+        t["proposed"] for t in per_trial)
+
+  # Resume: the same command in the same work directory reads every block back and flies nothing
+  def no_flying(*a, **k):
+    raise AssertionError("a finished block was flown again")
+  monkeypatch.setattr(experiment.closed_loop, "run_trials", no_flying)
+  again = experiment.run_experiment(cfg, str(tmp_path / "exp"))
+  assert again["resumed_blocks"] == sorted(f"{m}__{tree}__seed0" for m in ("expert", "vint", "ours")
+                                           for tree in [os.listdir(tmp_path / "exp" / "trials")[0].split("__")[1]])
+  assert json.load(open(tmp_path / "exp" / "closed_loop.json"))["trials"] == report["trials"]
+  assert again["components"] == summary["components"]
+  # ...but a block flown under another step limit is not reused
+  cfg.max_steps = 16
+  with pytest.raises(AssertionError, match="flown again"):
+    experiment.run_experiment(cfg, str(tmp_path / "exp"))
 
 
 def test_missing_critic_runs_turn_the_critic_off(tmp_path, caplog):
@@ -56,3 +79,21 @@ def test_methods_from_the_command_line_are_plain_dicts_and_still_run():
   assert (ours.name, ours.kind, ours.workdir, ours.options.hierarchy) == ("ours", "ours", "r", "paper")
   with pytest.raises(ValueError, match=r"config.methods\[1\]"):
     method_specs([{"name": "a", "kind": "expert"}, {"name": "b"}])
+
+
+def test_a_damaged_trial_block_is_an_error_naming_its_file(tmp_path):
+  import numpy as np
+  from broncho_jax.eval import closed_loop, trial_cache
+  r = closed_loop.TrialResult(target="RB1", success=True, wrong_branch=False, max_generation=4,
+                              terminal_generation=4, actions=3, endpoint=np.ones(3), expert_endpoint=np.zeros(3),
+                              frames=np.full((40, 4, 5, 3), 7, np.uint8), action_log=np.array([0, 2, 6]),
+                              extras={"llm_calls": 2, "decision_log": ["not kept"]})
+  path = trial_cache.block_path(str(tmp_path), "ours/x", "phantom-1000", 0)
+  trial_cache.save_block(path, [r, r], "fp")
+  (back, _) = trial_cache.load_block(path, "fp")
+  assert back.frames.shape == (30, 4, 5, 3) and back.action_log.tolist() == [0, 2, 6]   # SSIM's window only
+  assert back.extras == {"llm_calls": 2} and back.endpoint.tolist() == [1.0, 1.0, 1.0]
+  assert trial_cache.load_block(path, "another fingerprint") is None
+  open(path + ".json", "w").write("{truncated")
+  with pytest.raises(ValueError, match=r"ours_x__phantom-1000__seed0\.json: unreadable"):
+    trial_cache.load_block(path, "fp")
