@@ -118,7 +118,8 @@ class _DiTCase:
     cfg.model.latent_shape = list(vae_lib.VAEConfig.from_dict(vae_cfg.model).latent_shape)
     task, tx = DiTTask(), optax.adamw(1e-4)
     graphdef, self.state = state_lib.init_state(task, cfg, tx, seed)
-    self.step_fn = jax.jit(state_lib.make_train_step(task, graphdef, tx), donate_argnums=0)
+    self.step_fn = state_lib.LeafStep(state_lib.make_train_step(task, graphdef, tx), self.state)   # as `broncho train`
+    self.state = self.step_fn.leaves(self.state)
     k = int(cfg.input.horizon)
     frames = int(cfg.input.context) + 1 + k
     rng = np.random.default_rng(seed)
@@ -127,7 +128,7 @@ class _DiTCase:
                  "actions": jnp.asarray(rng.integers(0, 7, (batch, k)), jnp.int32)}
 
   def __call__(self) -> None:
-    self.state, metrics = self.step_fn(self.state, self.data)
+    self.state, metrics = self.step_fn.on_leaves(self.state, self.data)
     jax.block_until_ready(metrics)
 
 

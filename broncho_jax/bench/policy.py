@@ -100,11 +100,12 @@ class _TrainCase:
     cfg = ConfigDict({"model": reactive_config(variant, fusion=fusion, **overrides).to_dict()})   # e.g. dtype
     tx = optax.adamw(5e-4, b1=0.9, b2=0.999, eps=1e-8, weight_decay=0.01)
     graphdef, self.state = state_lib.init_state(task, cfg, tx, seed)
-    self.step_fn = jax.jit(state_lib.make_train_step(task, graphdef, tx), donate_argnums=0)   # as `broncho train`
+    self.step_fn = state_lib.LeafStep(state_lib.make_train_step(task, graphdef, tx), self.state)   # as `broncho train`
+    self.state = self.step_fn.leaves(self.state)
     self.data = random_batch(jax.random.key(seed), batch, cfg.model.context_size)
 
   def __call__(self) -> None:
-    self.state, metrics = self.step_fn(self.state, self.data)
+    self.state, metrics = self.step_fn.on_leaves(self.state, self.data)
     jax.block_until_ready(metrics)
 
 

@@ -63,7 +63,9 @@ def build(config, task):
   state = distributed.replicate(state, mesh)
   # The state is donated: its buffers become the next state's (an in-place optimizer update instead of a
   # fresh ~4 x params bytes each step; the paper-size step at batch 32 measured 24.7 -> 27.9 samples/s).
-  train_step = jax.jit(step_fn, out_shardings=(rep, rep), donate_argnums=0)
+  # Jitted over the state's leaves (state_lib.LeafStep: the Python flattening of nnx Variables was ~10% of a
+  # `cpu` reactive step); train() holds the leaves and rebuilds the TrainState for evals and checkpoints.
+  train_step = state_lib.LeafStep(step_fn, state, out_shardings=(rep, rep))
   # Eval outputs are per-example rows, sharded like the batch that made them: each process takes back its own
   # rows (distributed.host_rows). Without a declared sharding the output lands wherever XLA puts it, and with
   # several processes most of it on devices this process cannot read.
@@ -119,10 +121,11 @@ def train(config, workdir: str, task, progress: bool = True, stop_after: int | N
   acc, last, t0 = [], {}, time.perf_counter()
   log_every, eval_every = int(tc.get("log_every", 50)), int(tc.get("eval_every", 0))
   end = total if stop_after is None else min(total, start + int(stop_after))
+  leaves = train_step.leaves(state)
   for step in range(start, end):
-    profiler.at(step, state)
+    profiler.at(step, leaves)
     batch = distributed.put_batch(next(train_iter), mesh)
-    state, m = train_step(state, batch)
+    leaves, m = train_step.on_leaves(leaves, batch)
     acc.append(m)
     done = step + 1
     if done % log_every == 0 or done == total:
@@ -134,11 +137,12 @@ def train(config, workdir: str, task, progress: bool = True, stop_after: int | N
       bar.update(len(acc), loss=float(np.mean(m_host["loss"])))
       acc, t0 = [], time.perf_counter()
     if eval_every and (done % eval_every == 0 or done == total) and hasattr(task, "evaluate"):
-      last.update(writer.write(done, evaluate(task, config, state, eval_step, mesh, n_rep)))
+      last.update(writer.write(done, evaluate(task, config, train_step.state(leaves), eval_step, mesh, n_rep)))
     if ckpt.should_save(done, force=(done == total)):
       # The next step donates `state`, and orbax leaves it to the caller not to touch buffers an async
       # write may still read: the write gets its own copy (one copy per save, not per step).
-      ckpt.save(done, jax.tree.map(jnp.copy, state), train_iter, force=(done == total))
+      ckpt.save(done, jax.tree.map(jnp.copy, train_step.state(leaves)), train_iter, force=(done == total))
+  state = train_step.state(leaves)
   profiler.stop(state)
   bar.close()
   ckpt.close()

@@ -94,6 +94,38 @@ def make_train_step(task: Task, graphdef, tx: optax.GradientTransformation, ema_
   return step
 
 
+class LeafStep:
+  """A train step jitted over the state's flat list of arrays, for loops that call it thousands of times.
+
+  Why: a TrainState holds nnx.State trees whose leaves are nnx Variables, and every call of a step jitted
+  over it flattens the state's Variables on the way in and builds new ones on the way out, in Python (the
+  `cpu` reactive state: ~600 of them, ~5 ms of a ~55 ms step on this CPU, profiled). Jitted over the leaves
+  (a plain list of arrays) the same step dispatches in C++; the TrainState is rebuilt only when the loop needs
+  it (evals, checkpoints). Values are those of the step over the TrainState: the same function of the same
+  arrays. The state is donated, as `loop.build` always did.
+  """
+
+  def __init__(self, step_fn: Callable, state: TrainState, **jit_kwargs):
+    self.treedef = jax.tree.structure(state)
+
+    def on_leaves(leaves, batch):
+      new, metrics = step_fn(jax.tree.unflatten(self.treedef, leaves), batch)
+      return jax.tree.leaves(new), metrics
+
+    self.on_leaves = jax.jit(on_leaves, donate_argnums=0, **jit_kwargs)
+
+  def leaves(self, state: TrainState) -> list:
+    return jax.tree.leaves(state)
+
+  def state(self, leaves: list) -> TrainState:
+    return jax.tree.unflatten(self.treedef, leaves)
+
+  def __call__(self, state: TrainState, batch: dict) -> tuple[TrainState, dict]:
+    """One step on a TrainState (tests and one-off calls; the loops hold leaves and call `on_leaves`)."""
+    leaves, metrics = self.on_leaves(self.leaves(state), batch)
+    return self.state(leaves), metrics
+
+
 def make_eval_step(task: Task, graphdef, use_ema: bool = False) -> Callable[[TrainState, dict], dict]:
   def step(state: TrainState, batch: dict):
     params = state.ema if (use_ema and state.ema is not None) else state.params

@@ -1,5 +1,4 @@
 """`broncho bench accelerator`: its keys, the batch fallback, and (slow) the whole --quick run through the CLI."""
-import io
 import json
 
 import pytest
@@ -60,13 +59,12 @@ def test_a_batch_that_does_not_fit_is_halved():
 
 
 @pytest.mark.slow
-def test_quick_bench_runs_through_the_cli(monkeypatch):
-  """Minutes on this CPU: XLA:CPU compiles the bfloat16 train step slowly (tests/models/test_mixed_precision.py)."""
+def test_quick_bench_runs_through_the_cli(capsys):
+  """Minutes on this CPU: XLA:CPU compiles the bfloat16 train step slowly (tests/models/test_mixed_precision.py).
+  `cli.main` points its output at sys.stdout when it starts, so the JSON is read from the captured stdout."""
   from broncho_jax import cli
-  stdout = io.StringIO()
-  monkeypatch.setattr(cli, "_OUT", stdout)
   assert cli.main(["bench", "accelerator", "--quick", "--json"]) == 0
-  out = json.loads(stdout.getvalue().strip().splitlines()[-1])
+  out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
   print(json.dumps(out))
   _check(out)
   assert out["quick"] and out["train_batch"] == 8
