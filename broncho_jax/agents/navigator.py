@@ -109,6 +109,9 @@ class NavigatorConfig:
   heading_margin: int = 2         # steps; one step of slack for the localiser's node jitter
   switch_margin: float = 0.02     # hysteresis: a new node/view must beat the current one's similarity by this
   commit_cycles: int = 0          # on a two-cycle bend loop, hold the strategic side's bend this many cycles
+  odometry: bool = True           # search the nodes at the scope's insertion depth (TopologicalLocaliser.window)
+  depth_back: int = 3             # forward steps (2 mm each) of slack behind / ahead of the executed insertion:
+  depth_ahead: int = 3            # blocked forwards at a wall and the plan's own back-and-forth
 
 
 def lumen_x(frames: np.ndarray, quantile: float = 0.1) -> np.ndarray:
@@ -146,27 +149,45 @@ class TopologicalLocaliser:
   (N, H, W, 3) (one view per node) or (N, V, H, W, 3) (V views per node: on the route, then off it); the match
   sets the node `k` and the view `v`."""
 
-  def __init__(self, node_views: np.ndarray, back: int = 4, ahead: int = 6, switch_margin: float = 0.0):
+  def __init__(self, node_views: np.ndarray, back: int = 4, ahead: int = 6, switch_margin: float = 0.0,
+               node_depth: np.ndarray | None = None):
     views = np.asarray(node_views)
     views = views[:, None] if views.ndim == 4 else views
     n, v = views.shape[:2]
     self.features = ncc_features(views.reshape((n * v,) + views.shape[2:])).reshape(n, v, -1)
     self.back, self.ahead = int(back), int(ahead)
     self.switch_margin = float(switch_margin)
+    self.node_depth = None if node_depth is None else np.asarray(node_depth, np.int64)
     self.k, self.v = 0, 0
 
   def reset(self, k: int = 0) -> None:
     self.k, self.v = int(k), 0
 
-  def localise(self, frame: np.ndarray) -> tuple[int, float]:
-    lo, hi = max(0, self.k - self.back), min(len(self.features), self.k + self.ahead + 1)
+  def window(self, depth: int | None = None) -> tuple[int, int]:
+    """Nodes [lo, hi) searched. By index around the last match; with `depth` (the scope's insertion, in
+    forward steps, from its own executed commands) the nodes whose planned insertion is within `back` steps
+    behind to `ahead` steps ahead of it. Why odometry: down a straight airway the live frame correlates
+    about equally (0.97-0.98) with every view of it, so the index window's match stays where it is while the
+    scope moves on, and leaves the window for good (measured: the reference agent's RB4 flight held node 0
+    for its first 40 forwards). The insertion depth is known to the robot without any sensor."""
+    if depth is None or self.node_depth is None:
+      return max(0, self.k - self.back), min(len(self.features), self.k + self.ahead + 1)
+    inside = np.flatnonzero((self.node_depth >= depth - self.back) & (self.node_depth <= depth + self.ahead))
+    if not len(inside):   # beyond the plan's deepest node (or before its first): its nearest end
+      end = len(self.features) - 1 if depth > self.node_depth[-1] else 0
+      return end, end + 1
+    return int(inside[0]), int(inside[-1]) + 1
+
+  def localise(self, frame: np.ndarray, depth: int | None = None) -> tuple[int, float]:
+    lo, hi = self.window(depth)
     sims = self.features[lo:hi] @ ncc_features(frame)[0]            # (window, V)
     k, v = np.unravel_index(int(np.argmax(sims)), sims.shape)
     # Hysteresis (switch_margin > 0): the current match stays unless another beats it on this frame by the
     # margin, so two look-alike nodes or views cannot take turns cycle by cycle (ViNT's closest-node flicker).
-    held = float(sims[self.k - lo, self.v])
-    if float(sims[k, v]) - held < self.switch_margin:
-      return self.k, held
+    if lo <= self.k < hi:
+      held = float(sims[self.k - lo, self.v])
+      if float(sims[k, v]) - held < self.switch_margin:
+        return self.k, held
     self.k, self.v = lo + int(k), int(v)
     return self.k, float(sims.max())
 
@@ -190,7 +211,16 @@ class DenseNavigator:
     if not 1 <= cfg.topk <= NUM_ACTIONS:
       raise ValueError(f"topk must be in 1..{NUM_ACTIONS}, got {cfg.topk}")
     self.cfg = cfg
-    self.localiser = TopologicalLocaliser(node_views, cfg.back, cfg.ahead, cfg.switch_margin)
+    # The planned insertion before each node, in forward steps: the planning flight's forwards minus backwards.
+    on = self.node_actions[:, 0]
+    moves = (on == int(Action.FORWARD)).astype(np.int64) - (on == int(Action.BACKWARD)).astype(np.int64)
+    self.node_depth = np.concatenate([[0], np.cumsum(moves)[:-1]])
+    self.depth = 0
+    if cfg.odometry:
+      self.localiser = TopologicalLocaliser(node_views, cfg.depth_back, cfg.depth_ahead, cfg.switch_margin,
+                                            node_depth=self.node_depth)
+    else:
+      self.localiser = TopologicalLocaliser(node_views, cfg.back, cfg.ahead, cfg.switch_margin)
     self.node_x = lumen_x(node_views[:, 0], cfg.servo_quantile) if cfg.servo else None
     # Net right-minus-left turns of the planning flight before each node (index N: the whole flight).
     on = self.node_actions[:, 0]
@@ -202,7 +232,7 @@ class DenseNavigator:
 
   def reset(self) -> None:
     self.localiser.reset(0)
-    self.turns = 0
+    self.turns, self.depth = 0, 0
     self.executed.clear()
     self.commit, self.commit_left = None, 0
 
@@ -210,6 +240,7 @@ class DenseNavigator:
     """The action executed this cycle and who decided it, for the heading's dead reckoning and the loop
     detector."""
     self.turns += int(action == RIGHT) - int(action == LEFT) if action is not None else 0
+    self.depth += int(action == int(Action.FORWARD)) - int(action == int(Action.BACKWARD)) if action is not None else 0
     self.executed.append((None if action is None else int(action), source))
     if self.cfg.commit_cycles and self.commit is None:
       self.commit = bend_loop_side(list(self.executed))
@@ -224,7 +255,7 @@ class DenseNavigator:
   def decide(self, ranked, frame: np.ndarray, subgoal_index: int) -> tuple[Decision | None, dict]:
     ranked = [int(a) for a in ranked]
     cfg, top1 = self.cfg, ranked[0]
-    k, sim = self.localiser.localise(frame)
+    k, sim = self.localiser.localise(frame, self.depth if self.cfg.odometry else None)
     j = int(subgoal_index)
     goal_node, last = int(self.subgoal_nodes[j]), j >= len(self.subgoal_nodes) - 1
     v = self.localiser.v

@@ -48,8 +48,39 @@ def nav(cfg=NavigatorConfig(), actions=None):
 
 
 def walk(n, v, to):
+  """The scope at node `to`, passing every third node on the way: its insertion (odometry) and the match."""
   for k in range(0, to + 1, 3):
-    n.localiser.localise(v[k])
+    n.depth = int(n.node_depth[k])
+    n.localiser.localise(v[k], n.depth)
+  n.depth = int(n.node_depth[to])
+
+
+def test_odometry_follows_the_scope_down_a_straight_airway_where_views_look_alike():
+  """Every view of a straight airway correlates with the live frame about equally: the index window's match
+  stays put while the scope moves on (the reference agent held node 0 for 40 forwards). The insertion depth
+  from the executed commands keeps the search where the scope is."""
+  rng = np.random.default_rng(3)
+  base = views(1)[0].astype(np.float32)
+  alike = np.clip(base[None] + rng.normal(0, 6, (24,) + base.shape), 0, 255).astype(np.uint8)
+  acts = [F] * 23 + [S]
+  blind = DenseNavigator(alike, acts, subgoal_nodes=[23], cfg=NavigatorConfig(odometry=False, off_route=()))
+  odo = DenseNavigator(alike, acts, subgoal_nodes=[23], cfg=NavigatorConfig(off_route=()))
+  assert odo.node_depth.tolist() == list(range(24))
+  live = np.clip(base + rng.normal(0, 6, base.shape), 0, 255).astype(np.uint8)
+  for _ in range(16):   # 16 forwards, the same-looking frame each time
+    for n in (blind, odo):
+      n.decide([F, L, R, U, D, B, S], live, 0)
+      n.record(F, "reactive")
+  k_blind, k_odo = blind.localiser.k, odo.localiser.k
+  assert k_blind <= 6 + 6 and 16 - 3 <= k_odo <= 16 + 3, (k_blind, k_odo)
+  # ...and a switch there, 7 nodes short of the subgoal, is vetoed by both, but only odometry knows why
+  assert odo.decide([S, F, L, R, U, D, B], live, 0)[0].source == "veto"
+  # Backwards count too; beyond the plan's deepest node the search holds its last node
+  for _ in range(40):
+    odo.record(F, "reactive")
+  assert odo.localiser.window(odo.depth) == (23, 24)
+  odo.record(B, "reactive")
+  assert odo.depth == 55
 
 
 def test_premature_switch_is_vetoed_far_from_the_subgoal_and_not_near_it():
