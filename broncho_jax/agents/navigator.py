@@ -69,6 +69,16 @@ small targets (experiments/hierarchy_curve.py:small, ours only; successes of 5, 
             generation 4 of 5). Random 0.4: 4 -> 5; random 0.5: 3 -> 3; random 0.3: 5 -> 5 (one commit, RB1,
             not acceptable; the other flights unchanged: their loops were the reactive agent's own, which the
             rule leaves alone); random 0.2: 5 -> 5. One gained, one lost: no evidence that it helps.
+Odometry (on): the localiser searches the nodes whose planned insertion depth is within `depth_back` /
+`depth_ahead` forward steps of the scope's own (its executed forwards minus backwards, `record`), not the
+index window around its last match. Everything above was measured on the controllable agents, which fly the
+planning flight's own poses whenever they are right, so the true node's view matched at ~1.0 and beat its
+neighbours. The trained reference agent flies its own line: down the trachea every view correlated 0.97-0.98
+with the live frame, the match (held by the hysteresis) stayed at node 0 for RB4's first 40 forwards, the
+scope left the index window for good, and the veto then blocked every switch (ours 0/17 on the held-out
+phantom, mean max generation 1.53). With odometry: ours 16/17 (5.53) with the warp-prior critic, 17/17 (5.59,
+the expert's figures) without it; the hierarchy curve's rows stay within one flight of the index window's
+(random 0.3 and 0.5: 5 -> 4 of 5; the others equal).
 Each part is an option (`NavigatorConfig`) so an ablation can switch it off. `decide` returns (a Decision or
 None when the reactive agent and the paper's rules should decide the cycle, the proposals made this cycle by
 component) so the caller's decision log can count who proposed what. Numpy and rank-0 leaves only.

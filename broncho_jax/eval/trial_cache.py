@@ -15,8 +15,8 @@ A block is two files under `<workdir>/trials/`:
   reads), concatenated with offsets; read back with `allow_pickle=False`.
 
 The fingerprint hashes what decides a block's outcome: the method's spec, the world, the step limit and start
-offset, the trial seed, and the identity of the weights it flies (a bundle's manifest, or a run's checkpoint
-steps). A block whose fingerprint differs (a retrained run, a changed option) is flown again, never reused.
+offset, the trial seed, the identity of the weights it flies (a bundle's manifest, or a run's checkpoint
+steps) and, for the hierarchy (the one kind that consults it), the critic's runs and weights. A block whose fingerprint differs (a retrained run, a changed option) is flown again, never reused.
 Code changes are not in it: after changing the simulator or an agent, fly into a fresh work directory.
 """
 from __future__ import annotations
@@ -54,9 +54,9 @@ def fingerprint(spec, config, seed: int) -> str:
   critic = config.get("critic", None)
   key = {"version": VERSION, "spec": spec, "world": config.world.to_dict(), "seed": int(seed),
          "max_steps": int(config.max_steps), "start_offset_mm": float(config.get("start_offset_mm", 0.0)),
-         "weights": _weights_identity(str(spec.get("workdir", "") or "")),
-         "critic": critic.to_dict() if hasattr(critic, "to_dict") else critic}
-  if spec.get("kind") == "ours" and critic:   # the critic's weights decide ours' blocks too
+         "weights": _weights_identity(str(spec.get("workdir", "") or ""))}
+  if spec.get("kind") == "ours" and critic:   # only the hierarchy consults the critic: its runs and weights
+    key["critic"] = critic.to_dict() if hasattr(critic, "to_dict") else dict(critic)
     key["critic_weights"] = [_weights_identity(str(critic.get(k, "") or "")) for k in ("dit_workdir", "vae_workdir")]
   return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
 
