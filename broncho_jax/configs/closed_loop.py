@@ -35,12 +35,13 @@ def method(name: str, kind: str, workdir: str = "", **options) -> dict:
 def baseline_methods(a: dict) -> list[dict]:
   """The paper's comparison: expert, GNM, ViNT (the reactive agent alone) and ours (the full hierarchy).
 
-  Ours runs the paper's strategic rules (keyframe priors, triggers, top-K consensus): with the trained reference
-  agent they measured 11/17 on the held-out phantom against 3/17 for the dense navigator (agents/navigator.py),
-  whose relocalised prior was acceptable on only 9% of the cycles it decided once the agent drifted off the
-  planned path, though it rescues the controllable agents of the hierarchy curve (the ablations fly both)."""
+  Ours is `hierarchy="ours"` (agents/navigator.py: dense priors on the relocalised route map, switch oversight,
+  odometry) on top of the paper's triggers and consensus. With the reference bundle on the held-out phantom
+  (400 steps, no critic) it measured 17/17 against 14/17 for the paper's rules alone and 13/17 for the agent
+  alone, and 17/17 vs 12/17 vs 10/17 on tree 2000; the paper's rules fly as `paper_rules` in the ablations.
+  Before the odometry the navigator lost the trained agent in the trachea and ours read 0/17."""
   return [method("expert", "expert"), method("gnm", "gnm", a["gnm"]), method("vint", "reactive", a["reactive"]),
-          method("ours", "ours", a["reactive"], hierarchy="paper")]
+          method("ours", "ours", a["reactive"], hierarchy="ours")]
 
 
 def closed_loop_config(name: str, a: dict, world: dict, methods: list[dict], *, seeds=(0,),
