@@ -226,11 +226,9 @@ class DenseNavigator:
     moves = (on == int(Action.FORWARD)).astype(np.int64) - (on == int(Action.BACKWARD)).astype(np.int64)
     self.node_depth = np.concatenate([[0], np.cumsum(moves)[:-1]])
     self.depth = 0
-    if cfg.odometry:
-      self.localiser = TopologicalLocaliser(node_views, cfg.depth_back, cfg.depth_ahead, cfg.switch_margin,
-                                            node_depth=self.node_depth)
-    else:
-      self.localiser = TopologicalLocaliser(node_views, cfg.back, cfg.ahead, cfg.switch_margin)
+    back, ahead = (cfg.depth_back, cfg.depth_ahead) if cfg.odometry else (cfg.back, cfg.ahead)
+    self.localiser = TopologicalLocaliser(node_views, back, ahead, cfg.switch_margin,
+                                          node_depth=self.node_depth if cfg.odometry else None)
     self.node_x = lumen_x(node_views[:, 0], cfg.servo_quantile) if cfg.servo else None
     # Net right-minus-left turns of the planning flight before each node (index N: the whole flight).
     on = self.node_actions[:, 0]

@@ -152,13 +152,14 @@ def comparisons_markdown(comparisons: Sequence[Mapping[str, Any]]) -> str:
   return markdown_table(["metric", "a", "b", "pairs", "a mean ± SD", "b mean ± SD", "t", "P (two-sided)"], rows)
 
 
-def _jsonable(x):
+def jsonable(x):
+  """Plain JSON values of nested dicts/lists/numpy scalars and arrays (non-finite floats -> None)."""
   if isinstance(x, dict):
-    return {str(k): _jsonable(v) for k, v in x.items()}
+    return {str(k): jsonable(v) for k, v in x.items()}
   if isinstance(x, (list, tuple)):
-    return [_jsonable(v) for v in x]
+    return [jsonable(v) for v in x]
   if isinstance(x, np.ndarray):
-    return _jsonable(x.tolist())
+    return jsonable(x.tolist())
   if isinstance(x, (np.floating, float)):
     return None if not math.isfinite(float(x)) else float(x)   # strict JSON has no NaN/Infinity
   if isinstance(x, np.integer):
@@ -171,7 +172,7 @@ def _jsonable(x):
 def write_json(path: str, obj: Any) -> str:
   os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
   with open(path, "w") as f:
-    json.dump(_jsonable(obj), f, indent=2, allow_nan=False)
+    json.dump(jsonable(obj), f, indent=2, allow_nan=False)
   return path
 
 

@@ -15,8 +15,9 @@ A block is two files under `<workdir>/trials/`:
   reads), concatenated with offsets; read back with `allow_pickle=False`.
 
 The fingerprint hashes what decides a block's outcome: the method's spec, the world, the step limit and start
-offset, the trial seed, the identity of the weights it flies (a bundle's manifest, or a run's checkpoint
-steps) and, for the hierarchy (the one kind that consults it), the critic's runs and weights. A block whose fingerprint differs (a retrained run, a changed option) is flown again, never reused.
+offset, the trial seed, the identity of the weights it flies (a bundle's manifest, or a run's newest
+checkpoint step) and, for the hierarchy (the one kind that consults it), the critic's runs and weights. A block
+whose fingerprint differs (a retrained run, a changed option) is flown again, never reused.
 Code changes are not in it: after changing the simulator or an agent, fly into a fresh work directory.
 """
 from __future__ import annotations
@@ -28,7 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from broncho_jax.eval import closed_loop, metrics
+from broncho_jax.eval import closed_loop, metrics, stats
+from broncho_jax.formats.bundle import MANIFEST_FILE
+from broncho_jax.train import restore
 
 # The extras the experiment summary reads, plus the decision log (cycle_log) that the issue asks for per trial.
 _EXTRAS = ("sources", "components", "llm_calls", "critic_calls", "compute_s", "llm_wait_s", "cycle_log")
@@ -36,16 +39,15 @@ VERSION = 1
 
 
 def _weights_identity(source: str) -> str:
-  """What changes when the weights a method flies change: a bundle's manifest (SHA-256 of every file), or the
-  checkpoint steps of a run directory."""
+  """What changes when the weights a method flies change: a bundle's manifest (SHA-256 of every file), or a
+  run directory's newest checkpoint step."""
   if not source:
     return ""
-  manifest = os.path.join(source, "manifest.json")
+  manifest = os.path.join(source, MANIFEST_FILE)
   if os.path.isfile(manifest):
     with open(manifest, "rb") as f:
       return hashlib.sha256(f.read()).hexdigest()
-  ckpt = os.path.join(source, "checkpoints")
-  return ",".join(sorted(os.listdir(ckpt))) if os.path.isdir(ckpt) else ""
+  return str(restore.latest_step(source))
 
 
 def fingerprint(spec, config, seed: int) -> str:
@@ -64,14 +66,6 @@ def fingerprint(spec, config, seed: int) -> str:
 def block_path(workdir: str, method: str, tree_id: str, seed: int) -> str:
   safe = lambda s: "".join(c if c.isalnum() or c in "-_." else "_" for c in str(s))  # noqa: E731
   return os.path.join(workdir, "trials", f"{safe(method)}__{safe(tree_id)}__seed{int(seed)}")
-
-
-def _jsonable(x):
-  if isinstance(x, np.generic):
-    return x.item()
-  if isinstance(x, np.ndarray):
-    return x.tolist()
-  raise TypeError(f"not JSON-serialisable: {type(x).__name__}")
 
 
 def _ragged(arrays: list[np.ndarray], dtype, shape_tail: tuple[int, ...]):
@@ -103,7 +97,7 @@ def save_block(path: str, results: list[closed_loop.TrialResult], fp: str) -> No
   with open(path + ".npz.tmp", "wb") as f:
     np.savez_compressed(f, **arrays)
   with open(path + ".json.tmp", "w") as f:
-    json.dump({"fingerprint": fp, "has_frames": has_frames, "trials": trials}, f, default=_jsonable)
+    json.dump(stats.jsonable({"fingerprint": fp, "has_frames": has_frames, "trials": trials}), f, allow_nan=False)
   os.replace(path + ".npz.tmp", path + ".npz")
   os.replace(path + ".json.tmp", path + ".json")   # last: the json's presence marks a whole block
 
@@ -120,8 +114,11 @@ def load_block(path: str, fp: str) -> list[closed_loop.TrialResult] | None:
     raise ValueError(f"{path}.json: unreadable trial block ({e}); move it away to fly the block again") from e
   if meta.get("fingerprint") != fp:
     return None
-  with np.load(path + ".npz", allow_pickle=False) as z:
-    data = {k: z[k] for k in z.files}
+  try:
+    with np.load(path + ".npz", allow_pickle=False) as z:
+      data = {k: z[k] for k in z.files}
+  except (OSError, ValueError) as e:
+    raise ValueError(f"{path}.npz: unreadable trial block ({e}); move it away to fly the block again") from e
   trials = meta.get("trials")
   if not isinstance(trials, list) or len(data["endpoints"]) != len(trials):
     raise ValueError(f"{path}.json: field 'trials' does not match {path}.npz's {len(data['endpoints'])} rows")
@@ -146,6 +143,6 @@ def write_decision_logs(workdir: str, rows: list[dict[str, Any]]) -> str:
   path = os.path.join(workdir, "decisions.jsonl")
   with open(path + ".tmp", "w") as f:
     for row in rows:
-      f.write(json.dumps(row, default=_jsonable) + "\n")
+      f.write(json.dumps(stats.jsonable(row), allow_nan=False) + "\n")
   os.replace(path + ".tmp", path)
   return path
