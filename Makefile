@@ -18,9 +18,12 @@ demo: $(BIN)/.installed
 	$(BIN)/broncho demo
 
 # CPU test suite (CI runs exactly this). Heavy tests are marked `slow` and run with `make test-all`.
-# The tests run on the allocator `broncho` uses (mimalloc preloaded, see broncho_jax/allocator.py).
+# The tests run on the allocator `broncho` uses (mimalloc preloaded, see broncho_jax/allocator.py), in
+# TEST_WORKERS processes (pytest-xdist), each taking whole files so that module fixtures are built once:
+# XLA compiles are mostly single-threaded, so two workers on two cores took 1,488 s against 1,997 s in one.
+TEST_WORKERS ?= 2
 test: $(BIN)/.installed
-	$(BIN)/python -m broncho_jax.allocator $(BIN)/python -m pytest -q -m "not slow" --durations=15
+	$(BIN)/python -m broncho_jax.allocator $(BIN)/python -m pytest -q -m "not slow" --durations=15 -n $(TEST_WORKERS) --dist loadfile
 
 test-all: $(BIN)/.installed
 	$(BIN)/python -m broncho_jax.allocator $(BIN)/python -m pytest -q
