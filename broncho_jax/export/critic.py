@@ -92,6 +92,19 @@ def random_critic(config: str | tuple = "small", *, ddim_steps: int = 4, seed: i
                                                                   else None})
 
 
+def same_vae_weights(trained_vae: str, vae_model) -> bool | None:
+  """Whether the run `trained_vae` (the VAE a DiT was trained on) holds `vae_model`'s weights, leaf by leaf;
+  None when it cannot be read. Weights, not paths: a copied or moved run holds the same VAE, and warning
+  about it would teach users to ignore the warning."""
+  try:
+    _, _, theirs = restore.load_run(trained_vae, task="vae")
+  except (FileNotFoundError, ValueError, OSError):
+    return None
+  a, b = (jax.tree.leaves(nnx.state(m, nnx.Param)) for m in (theirs, vae_model))
+  return len(a) == len(b) and all(x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y))
+                                  for x, y in zip(a, b))
+
+
 def load_params(vae_workdir: str | None, dit_workdir: str, *, net: str = "alex") -> tuple[CriticParams, dict]:
   """(CriticParams, source info) of trained runs; `vae_workdir` None takes the DiT run's own VAE."""
   dit_cfg = restore.read_config(dit_workdir, task="dit")
@@ -99,10 +112,15 @@ def load_params(vae_workdir: str | None, dit_workdir: str, *, net: str = "alex")
   vae_workdir = vae_workdir or trained_vae
   if not vae_workdir:
     raise ValueError(f"{dit_workdir}: its config names no vae_workdir; pass vae_workdir")
-  if trained_vae and os.path.realpath(trained_vae) != os.path.realpath(vae_workdir):
-    logger.warning("the DiT in %s was trained on latents of %s, not %s: its predictions may be meaningless",
-                   dit_workdir, trained_vae, vae_workdir)
   _, _, vae_model = restore.load_run(vae_workdir, task="vae")
+  if trained_vae and os.path.realpath(trained_vae) != os.path.realpath(vae_workdir):
+    same = same_vae_weights(trained_vae, vae_model)
+    if same is None:
+      logger.warning("the DiT in %s was trained on latents of %s, which has no readable run any more: nothing "
+                     "shows that %s holds the same VAE", dit_workdir, trained_vae, vae_workdir)
+    elif not same:
+      logger.warning("the DiT in %s was trained on latents of %s, whose weights differ from %s's: its "
+                     "predictions may be meaningless", dit_workdir, trained_vae, vae_workdir)
   config, task, dit_model = restore.load_run(dit_workdir, task="dit")
   params = params_from_models(vae_model, dit_model, task.schedule, context_frames=int(config.input.context) + 1,
                               net=net)

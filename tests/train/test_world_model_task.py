@@ -6,6 +6,7 @@ that read the label instead of the executed action would be caught.
 """
 import json
 
+import jax
 import numpy as np
 import pytest
 
@@ -81,6 +82,28 @@ def test_vae_task_trains_and_reports_psnr_ssim(vae_run):
   assert len([r for r in rows if "train/loss" in r]) == 2          # log_every 1
   # The running latent statistics moved off their initial values during training (they are model state).
   assert not np.allclose(np.asarray(res["state"].model_state["latent_std"][...]), 1.0)
+
+
+def test_the_critic_checks_the_dits_vae_by_weights_not_by_path(vae_run, dit_run, tmp_path, caplog):
+  import shutil
+
+  from flax import nnx
+
+  from broncho_jax.export import critic as critic_export
+  from broncho_jax.train import restore
+  copy = str(tmp_path / "vae_copy")
+  shutil.copytree(vae_run[0], copy)
+  _, _, model = restore.load_run(copy, task="vae")
+  assert critic_export.same_vae_weights(vae_run[0], model) is True
+  assert critic_export.same_vae_weights(str(tmp_path / "gone"), model) is None
+  params = nnx.state(model, nnx.Param)
+  first = jax.tree.leaves(params)[0]
+  nnx.update(model, jax.tree.map(lambda x: x + 1e-3 if x is first else x, params))   # one leaf off: another VAE
+  assert critic_export.same_vae_weights(vae_run[0], model) is False
+  # Through load_params: a copy of the DiT's own VAE is silent (it warned before, by path).
+  with caplog.at_level("WARNING", logger=critic_export.logger.name):
+    _, source = critic_export.load_params(copy, dit_run[0])
+  assert not caplog.records and source["vae_workdir"] == copy
 
 
 def test_dit_task_trains_on_frozen_latents_and_reports_action_sensitivity(dit_run):
