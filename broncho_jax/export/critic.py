@@ -113,6 +113,7 @@ def load_params(vae_workdir: str | None, dit_workdir: str, *, net: str = "alex")
   if not vae_workdir:
     raise ValueError(f"{dit_workdir}: its config names no vae_workdir; pass vae_workdir")
   _, _, vae_model = restore.load_run(vae_workdir, task="vae")
+  same = True
   if trained_vae and os.path.realpath(trained_vae) != os.path.realpath(vae_workdir):
     same = same_vae_weights(trained_vae, vae_model)
     if same is None:
@@ -121,7 +122,9 @@ def load_params(vae_workdir: str | None, dit_workdir: str, *, net: str = "alex")
     elif not same:
       logger.warning("the DiT in %s was trained on latents of %s, whose weights differ from %s's: its "
                      "predictions may be meaningless", dit_workdir, trained_vae, vae_workdir)
-  config, task, dit_model = restore.load_run(dit_workdir, task="dit")
+  # A DiT reads its VAE's config for the latent shape when it is built: from the given VAE, if its own is gone.
+  config, task, dit_model = restore.load_run(dit_workdir, task="dit",
+                                             model_overrides=None if same else {"vae_workdir": vae_workdir})
   params = params_from_models(vae_model, dit_model, task.schedule, context_frames=int(config.input.context) + 1,
                               net=net)
   source = {"weights": "trained", "vae_workdir": os.path.abspath(vae_workdir),

@@ -41,9 +41,13 @@ def read_config(workdir: str, task: str | None = None) -> ml_collections.ConfigD
   return config
 
 
-def restore(workdir: str, *, task: str | None = None, step: int | None = None):
-  """(config, task object, graphdef, restored train state) of a run's checkpoint (the latest by default)."""
+def restore(workdir: str, *, task: str | None = None, step: int | None = None, model_overrides: dict | None = None):
+  """(config, task object, graphdef, restored train state) of a run's checkpoint (the latest by default).
+  `model_overrides` replace fields of the run's `config.model` before the model is built, e.g. the new place
+  of a moved VAE run whose config a DiT reads for its latent shape."""
   config = read_config(workdir, task)
+  if model_overrides:
+    config.model.update(model_overrides)
   task_obj = tasks.get_task(config.task)
   config.opt.total_steps = int(config.train.steps)
   ema = float(config.opt.get("ema_decay", 0.0)) > 0
@@ -58,10 +62,10 @@ def restore(workdir: str, *, task: str | None = None, step: int | None = None):
 
 
 def load_run(workdir: str, use_ema: bool = True, *, task: str | None = None, step: int | None = None,
-             with_step: bool = False):
+             with_step: bool = False, model_overrides: dict | None = None):
   """(config, task object, model) of a run's checkpoint, the model in eval mode (EMA weights when kept);
   `with_step` appends the checkpoint's step."""
-  config, task_obj, graphdef, restored = restore(workdir, task=task, step=step)
+  config, task_obj, graphdef, restored = restore(workdir, task=task, step=step, model_overrides=model_overrides)
   params = restored.ema if (use_ema and getattr(restored, "ema", None) is not None) else restored.params
   model = nnx.merge(graphdef, params, restored.model_state)
   model.eval()

@@ -5,6 +5,7 @@ something to reconstruct; executed actions differ from the expert label on every
 that read the label instead of the executed action would be caught.
 """
 import json
+import os
 
 import jax
 import numpy as np
@@ -102,8 +103,19 @@ def test_the_critic_checks_the_dits_vae_by_weights_not_by_path(vae_run, dit_run,
   assert critic_export.same_vae_weights(vae_run[0], model) is False
   # Through load_params: a copy of the DiT's own VAE is silent (it warned before, by path).
   with caplog.at_level("WARNING", logger=critic_export.logger.name):
-    _, source = critic_export.load_params(copy, dit_run[0])
+    first, source = critic_export.load_params(copy, dit_run[0])
   assert not caplog.records and source["vae_workdir"] == copy
+  # The DiT's VAE run moved away: the DiT still loads (its latent shape from the given VAE), with a warning.
+  moved = str(tmp_path / "vae_moved")
+  os.rename(vae_run[0], moved)
+  try:
+    with caplog.at_level("WARNING", logger=critic_export.logger.name):
+      params, _ = critic_export.load_params(moved, dit_run[0])
+  finally:
+    os.rename(moved, vae_run[0])
+  assert len(caplog.records) == 1 and "no readable run" in caplog.records[0].getMessage()
+  assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params.dit), jax.tree.leaves(first.dit)))
+  assert params.max_steps == first.max_steps and params.image_shape == first.image_shape
 
 
 def test_dit_task_trains_on_frozen_latents_and_reports_action_sensitivity(dit_run):
