@@ -46,11 +46,13 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
                                            "plan": "held", "ceiling_plans": ["held", "then_forward"]})
   # DDPM (T = 1000 denoising steps per decision) is the cost here: ~1000x a DDIM-1 decision, so a subset;
   # n = 0 skips the section.
-  c.agreement = ml_collections.ConfigDict({"n": 24, "ddim_steps": [1, 2, 4, 8, 16, 32], "threshold": 0.95})
+  # ddpm_reseed: a second DDPM chain under another key (DDPM is stochastic; measured at n = 8: see the README).
+  c.agreement = ml_collections.ConfigDict({"n": 24, "ddim_steps": [1, 2, 4, 8, 16, 32], "threshold": 0.95,
+                                           "ddpm_reseed": True})
   if variant == "tiny":
     c.world.targets, c.world.max_steps = ["RB1", "LB10"], 250
     c.rollout.n_states, c.rollout.batch_size = 2, 6
     c.decisions.n = 6
     c.decisions.ceiling_plans = ["held"]
-    c.agreement.n, c.agreement.ddim_steps = 2, [1, 2]
+    c.agreement.n, c.agreement.ddim_steps, c.agreement.ddpm_reseed = 2, [1, 2], False
   return c

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from broncho_jax.agents.critic import Critic, CriticParams, rank_candidates
+from broncho_jax.agents.critic import Critic, CriticParams, critic_key, rank_candidates
 from broncho_jax.eval import decision_ceiling as dc, decision_set as ds_lib, rollout_quality as rq
 from broncho_jax.models import diffusion, dit as dit_lib
 
@@ -99,10 +99,10 @@ def _batched_best(params: CriticParams, hist_NxPxHxWx3, cands_NxCxS, goal_NxHxWx
 
 def critic_picks(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, limit: int | None = None, *,
                  sampler: str | None = None, ddim_steps: int | None = None, batch: int = 8,
-                 plan: str = "held") -> np.ndarray:
+                 plan: str = "held", key: jax.Array | None = None) -> np.ndarray:
   """Column (0/1) of the critic's pick per decision; candidates are `horizon`-step plans of their first action
-  (decision_ceiling.candidate_plans: held, or then forward). `sampler` / `ddim_steps` default to the critic's
-  own; decisions go `batch` at a time (the last padded)."""
+  (decision_ceiling.candidate_plans: held, or then forward). `sampler` / `ddim_steps` / `key` default to the
+  critic's own; decisions go `batch` at a time (the last padded)."""
   n = len(ds) if limit is None else min(int(limit), len(ds))
   batch = min(batch, n)   # a padded row costs as much as a real one (the DDPM chain: T model calls)
   hist = ds.history[:n, -critic.context_frames:]
@@ -114,7 +114,8 @@ def critic_picks(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, limit: in
     pad = batch - len(h)
     if pad:
       h, c, g = (np.concatenate([x, np.repeat(x[-1:], pad, 0)]) for x in (h, c, g))
-    best = _batched_best(critic.params, jnp.asarray(h), jnp.asarray(c), jnp.asarray(g), critic.key,
+    best = _batched_best(critic.params, jnp.asarray(h), jnp.asarray(c), jnp.asarray(g),
+                         critic.key if key is None else key,
                          sampler=sampler or critic.sampler, ddim_steps=int(ddim_steps or critic.ddim_steps),
                          clip_x0=critic.clip_x0)
     picks.append(np.asarray(best)[:batch - pad])
@@ -143,7 +144,12 @@ def agreement_section(critic: Critic, ds: ds_lib.DecisionSet, horizon: int, cfg,
   t0 = time.perf_counter()
   ddpm = critic_picks(critic, ds, horizon, n, sampler="ddpm", plan=plan)
   out: dict[str, Any] = {"n": n, "ddpm_seconds_per_decision": (time.perf_counter() - t0) / max(n, 1),
-                         "ddpm_accuracy": float(np.mean(ddpm == ds.good[:n]))}
+                         "ddpm_accuracy": float(np.mean(ddpm == ds.good[:n])), "ddpm_picks": ddpm.tolist()}
+  if cfg.get("ddpm_reseed", False):
+    # DDPM is stochastic: the same chain under another noise key says how often its own pick flips, the
+    # ceiling of any sampler's agreement with one DDPM draw (it costs a second chain).
+    again = critic_picks(critic, ds, horizon, n, sampler="ddpm", plan=plan, key=critic_key(critic.seed + 1))
+    out["ddpm_reseeded"] = float(np.mean(again == ddpm))
   for k in cfg.ddim_steps:
     picks = critic_picks(critic, ds, horizon, n, sampler="ddim", ddim_steps=int(k), plan=plan)
     out[str(int(k))] = float(np.mean(picks == ddpm))

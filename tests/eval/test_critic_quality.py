@@ -154,3 +154,32 @@ def test_ddpm_decision_equals_ddim_with_eta_one_over_every_step():
   assert not np.allclose(np.asarray(ddim), np.asarray(scores))
   with pytest.raises(ValueError):
     critic_lib.Critic(params, sampler="pndm")
+
+
+def test_agreement_measures_ddim_against_ddpm_and_ddpm_against_itself_reseeded(monkeypatch):
+  """DDPM is stochastic: with `ddpm_reseed` a second chain under the key of seed + 1 says how often its own
+  pick flips (here 1 of 4 decisions), beside each DDIM k's agreement with the first chain."""
+  import types
+
+  import ml_collections
+
+  from broncho_jax.agents.critic import critic_key
+  reseeded = np.asarray(jax.random.key_data(critic_key(8)))
+  calls = []
+
+  def fake_picks(critic, ds, horizon, n, *, sampler, ddim_steps=None, plan="held", key=None):
+    calls.append((sampler, ddim_steps))
+    if sampler == "ddpm":
+      again = key is not None and np.array_equal(np.asarray(jax.random.key_data(key)), reseeded)
+      return np.array([0, 1, 1, 1] if again else [0, 1, 0, 1])
+    return np.array([0, 1, 0, 0] if ddim_steps == 1 else [0, 1, 0, 1])
+  monkeypatch.setattr(critic_quality, "critic_picks", fake_picks)
+  ds = type("DS", (), {"good": np.array([0, 1, 0, 0]), "__len__": lambda self: 4})()
+  critic = types.SimpleNamespace(seed=7)
+  cfg = ml_collections.ConfigDict({"n": 4, "ddim_steps": [1, 2], "threshold": 0.95, "ddpm_reseed": True})
+  out = critic_quality.agreement_section(critic, ds, 5, cfg)
+  assert out["ddpm_reseeded"] == 0.75 and out["ddpm_picks"] == [0, 1, 0, 1] and out["ddpm_accuracy"] == 0.75
+  assert out["1"] == 0.75 and out["2"] == 1.0 and out["default"] == 2 and out["meets_threshold"]
+  assert calls == [("ddpm", None), ("ddpm", None), ("ddim", 1), ("ddim", 2)]
+  cfg.ddpm_reseed = False
+  assert "ddpm_reseeded" not in critic_quality.agreement_section(critic, ds, 5, cfg)
