@@ -48,7 +48,7 @@ def get_config(arg=None):
   c.rank = 2              # the expert's label sits 2nd on an erroneous cycle: inside preop's top-3
   # Two seeds of the errors' random draws (small): n = 10 flights per row. With one (n = 5) the ordering of
   # two methods hung on a single flight (random 0.2: paper 2/5 vs reactive 3/5). Seeds 0 and 1 took 1,266 s
-  # under a load of ~6 beside two other jobs (one seed: 252 s on a quieter machine).
+  # under a load of ~6 beside two other jobs, 294 s on tree 2000 with the machine nearly idle (one seed: 252 s).
   c.seeds = [0, 1] if variant == "small" else [0]
   c.max_steps = int(v["max_steps"])
   # XLA's persistent compilation cache (eval/curve.py): a rerun skips the compiles. "" turns it off (tiny, the
