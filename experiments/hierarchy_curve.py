@@ -7,8 +7,8 @@ Controllable reactive agents (eval/controllable.py) fly the held-out phantom (hu
 random errors at rates 0.1-0.5 and left/right mirrored at bifurcations, each flown by the agent alone, the
 paper's hierarchy and ours (eval/curve.py). `small` is sized to finish within 20 minutes on a 2-core CPU:
 five targets across both lungs and all five lobes, 300 steps (the expert needs 119-178 to the phantom's
-targets), random 0.1-0.5 and mirrored 1.0, two seeds of the errors' draws. `quick` is a third of it. `tiny` is the test's: one target, one
-rate, a few steps.
+targets), random 0.1-0.5 and mirrored 1.0, two seeds of the errors' draws. `quick` is a third of it. `tiny`
+is the test's: one target, one rate, a few steps.
 """
 import ml_collections
 

@@ -93,14 +93,14 @@ def random_critic(config: str | tuple = "small", *, ddim_steps: int = 4, seed: i
 
 
 def same_vae_weights(trained_vae: str, vae_model) -> bool | None:
-  """Whether the run `trained_vae` (the VAE a DiT was trained on) holds `vae_model`'s weights, leaf by leaf;
-  None when it cannot be read. Weights, not paths: a copied or moved run holds the same VAE, and warning
+  """Whether the run `trained_vae` (the VAE a DiT was trained on) holds `vae_model`'s weights and running
+  latent statistics (they scale every latent), leaf by leaf; None when it cannot be read. Weights, not paths: a copied or moved run holds the same VAE, and warning
   about it would teach users to ignore the warning."""
   try:
     _, _, theirs = restore.load_run(trained_vae, task="vae")
   except (FileNotFoundError, ValueError, OSError):
     return None
-  a, b = (jax.tree.leaves(nnx.state(m, nnx.Param)) for m in (theirs, vae_model))
+  a, b = (jax.tree.leaves(nnx.state(m)) for m in (theirs, vae_model))
   return len(a) == len(b) and all(x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y))
                                   for x, y in zip(a, b))
 

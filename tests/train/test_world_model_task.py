@@ -98,12 +98,12 @@ def test_the_critic_checks_the_dits_vae_by_weights_not_by_path(vae_run, dit_run,
   assert critic_export.same_vae_weights(vae_run[0], model) is True
   assert critic_export.same_vae_weights(str(tmp_path / "gone"), model) is None
   params = nnx.state(model, nnx.Param)
-  first = jax.tree.leaves(params)[0]
-  nnx.update(model, jax.tree.map(lambda x: x + 1e-3 if x is first else x, params))   # one leaf off: another VAE
+  leaf = jax.tree.leaves(params)[0]
+  nnx.update(model, jax.tree.map(lambda x: x + 1e-3 if x is leaf else x, params))   # one leaf off: another VAE
   assert critic_export.same_vae_weights(vae_run[0], model) is False
   # Through load_params: a copy of the DiT's own VAE is silent (it warned before, by path).
   with caplog.at_level("WARNING", logger=critic_export.logger.name):
-    first, source = critic_export.load_params(copy, dit_run[0])
+    from_copy, source = critic_export.load_params(copy, dit_run[0])
   assert not caplog.records and source["vae_workdir"] == copy
   # The DiT's VAE run moved away: the DiT still loads (its latent shape from the given VAE), with a warning.
   moved = str(tmp_path / "vae_moved")
@@ -114,8 +114,8 @@ def test_the_critic_checks_the_dits_vae_by_weights_not_by_path(vae_run, dit_run,
   finally:
     os.rename(moved, vae_run[0])
   assert len(caplog.records) == 1 and "no readable run" in caplog.records[0].getMessage()
-  assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params.dit), jax.tree.leaves(first.dit)))
-  assert params.max_steps == first.max_steps and params.image_shape == first.image_shape
+  assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params.dit), jax.tree.leaves(from_copy.dit)))
+  assert params.max_steps == from_copy.max_steps and params.image_shape == from_copy.image_shape
 
 
 def test_dit_task_trains_on_frozen_latents_and_reports_action_sensitivity(dit_run):
