@@ -193,6 +193,12 @@ def _dagger_loop_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--eval-steps", type=int, default=400)
   p.add_argument("--seed", type=int, default=0)
 
+def _reference_arguments(p: argparse.ArgumentParser) -> None:
+  p.add_argument("--config", required=True, help="the recipe (experiments/reference.py:cpu,data_dir=D; "
+                 "--config.x=v ok)")
+  p.add_argument("--workdir", required=True, help="rounds' runs, recordings, dagger.json and reference.json")
+  p.add_argument("--out", default="", help="bundle directory the last round is exported to (empty: no export)")
+
 def _style_arguments(p: argparse.ArgumentParser) -> None:
   p.add_argument("--workdir", required=True, help="CycleGAN training work directory")
   p.add_argument("--explore", required=True, help="built exploration dataset directory")
@@ -235,6 +241,9 @@ _JOBS = {
                "the visited states (recorded episodes)", _dagger_arguments),
     "dagger-loop": ("broncho_jax.workflows.dagger_loop", "iterated DAgger in one command: rounds of fly -> expert "
                     "labels -> aggregate -> fine-tune, with closed-loop figures per round", _dagger_loop_arguments),
+    "reference": ("broncho_jax.workflows.reference", "the reference agent from nothing in one command: datasets, "
+                  "behaviour cloning, the DAgger schedule, export (experiments/reference.py)",
+                  _reference_arguments),
     "synthesize": ("broncho_jax.workflows.synthesis", "synthetic phantom instances from a trained CycleGAN run",
                    _synth_arguments),
     "style-eval": ("broncho_jax.eval.style_transfer", "CycleGAN translation quality vs the true virtual view "
@@ -370,7 +379,7 @@ def main(argv=None) -> int:
   # `--config.x.y=v` overrides belong to the commands that load a config; anything else unknown is an error as usual.
   args.overrides = [u for u in unknown if u.startswith("--config.")]
   rest = [u for u in unknown if not u.startswith("--config.")]
-  if rest or (args.overrides and args.cmd not in ("train", "eval", "dagger-loop")):
+  if rest or (args.overrides and args.cmd not in ("train", "eval", "dagger-loop", "reference")):
     parser.error(f"unrecognized arguments: {' '.join(rest or args.overrides)}")
   global _OUT
   _OUT = sys.stdout

@@ -62,6 +62,19 @@ def shard_episodes(spec: corpus.DatasetSpec, shard: corpus.Shard, cfg: generate.
 
 
 # ------------------------------------------------------------------------------------------ shard files
+def _dedup_rows(value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+  """(unique rows in first-seen order, int32 index with unique[index] == value). `np.unique(axis=0)` would
+  sort the rows as a structured dtype of one field per byte (16k fields for a frame): profiled, that was 27% of
+  a branch-pair build; a dictionary of each row's bytes does the same in linear time."""
+  seen: dict[bytes, int] = {}
+  index, first = np.empty(len(value), np.int32), []
+  for t, row in enumerate(value):
+    k = seen.setdefault(np.ascontiguousarray(row).tobytes(), len(seen))
+    if k == len(first):
+      first.append(t)
+    index[t] = k
+  return value[np.asarray(first, np.int64)], index
+
 def save_shard(path: str, episodes: list[dict[str, Any]]) -> None:
   """Atomically writes episodes (numpy arrays + string metadata) as one uncompressed .npz."""
   arrays: dict[str, np.ndarray] = {"__episodes": np.asarray(len(episodes)),
@@ -72,10 +85,9 @@ def save_shard(path: str, episodes: list[dict[str, Any]]) -> None:
       if isinstance(value, str):
         arrays[key] = np.asarray(value)  # a unicode array, which loads without pickle
       elif name in _DEDUP_FIELDS:
-        flat = np.asarray(value).reshape(len(value), -1)
-        unique, index = np.unique(flat, axis=0, return_inverse=True)
-        arrays[key + "#unique"] = unique.reshape((-1,) + value.shape[1:])
-        arrays[key + "#index"] = index.reshape(-1).astype(np.int32)
+        unique, index = _dedup_rows(np.asarray(value))
+        arrays[key + "#unique"] = unique
+        arrays[key + "#index"] = index
       else:
         arrays[key] = np.asarray(value)
   tmp = path + ".tmp"

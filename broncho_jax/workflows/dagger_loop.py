@@ -19,6 +19,7 @@ as `broncho eval` flies it. The loop resumes: a round whose training run is comp
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import os
 import shutil
@@ -57,9 +58,43 @@ def _write_log(log: dict, path: str) -> None:
   os.replace(path + ".tmp", path)   # a killed loop never leaves half a log
 
 
+@dataclasses.dataclass(frozen=True)
+class Round:
+  """One DAgger round: who flies where, and how its recordings enter the mixture.
+
+  `weight` is the mixture weight of this round's recordings (0: the config mixture's total weight). `add` are
+  mixture entries ({name, path, weight}) that join from this round on (e.g. branch-contrast pairs), `reweight`
+  new weights for entries already in the mixture, by name (an older round's recordings weighed down as newer
+  ones arrive). `seed` seeds the collection (None: the loop's seed + the round number)."""
+  trees: tuple[int, ...]
+  beta: float
+  steps: int
+  max_steps: int = 300
+  weight: float = 0.0
+  add: tuple[dict, ...] = ()
+  reweight: tuple[tuple[str, float], ...] = ()
+  seed: int | None = None
+
+
+def uniform_rounds(rounds: int, trees: list[int], round_steps: int, *, beta: float = 0.5, beta_decay: float = 0.5,
+                   max_steps: int = 300, dagger_weight: float = 0.0) -> list[Round]:
+  """The command line's schedule: the same trees every round, beta_r = beta * decay^(r-1)."""
+  return [Round(tuple(trees), beta * beta_decay ** (r - 1), int(round_steps), int(max_steps), float(dagger_weight))
+          for r in range(1, rounds + 1)]
+
+
 def iterate(config, workdir: str, *, rounds: int, trees: list[int], round_steps: int, data_dir: str,
             beta: float = 0.5, beta_decay: float = 0.5, max_steps: int = 300, dagger_weight: float = 0.0,
             eval_targets: list[str] | None = None, eval_steps: int = 400, seed: int = 0) -> dict:
+  schedule = uniform_rounds(rounds, trees, round_steps, beta=beta, beta_decay=beta_decay, max_steps=max_steps,
+                            dagger_weight=dagger_weight)
+  return iterate_schedule(config, workdir, schedule, data_dir=data_dir, eval_targets=eval_targets,
+                          eval_steps=eval_steps, seed=seed)
+
+
+def iterate_schedule(config, workdir: str, schedule: list[Round], *, data_dir: str,
+                     eval_targets: list[str] | None = None, eval_steps: int = 400, seed: int = 0) -> dict:
+  """Round 0 (the config's own run), then each round of `schedule` in turn; returns the log (`dagger.json`)."""
   from broncho_jax.workflows import dagger
   from data_pipeline import build
   os.makedirs(workdir, exist_ok=True)
@@ -84,27 +119,33 @@ def iterate(config, workdir: str, *, rounds: int, trees: list[int], round_steps:
       row["heldout"] = _heldout_flights(prev, eval_targets, eval_steps, seed)
     record(row)
   mixture = [dict(m) for m in config.input.mixture]
-  if dagger_weight <= 0:   # auto: each round's recordings weigh as much as the whole expert corpus
-    dagger_weight = sum(float(m.get("weight", 1.0)) for m in mixture) or 1.0
-  for r in range(1, rounds + 1):
+  auto_weight = sum(float(m.get("weight", 1.0)) for m in mixture) or 1.0   # the whole expert corpus's weight
+  for r, spec in enumerate(schedule, start=1):
     t_round = time.time()
     run, episodes = os.path.join(workdir, f"round{r}"), os.path.join(workdir, "episodes", f"round{r}")
     collect_file = os.path.join(episodes, "collect.json")
     if not os.path.isfile(collect_file):
       shutil.rmtree(episodes, ignore_errors=True)   # a killed collection: its partial episodes are redone
-      stats = dagger.collect(prev, episodes, trees, beta=beta * beta_decay ** (r - 1), max_steps=max_steps,
-                             seed=seed + r)
+      stats = dagger.collect(prev, episodes, list(spec.trees), beta=spec.beta, max_steps=spec.max_steps,
+                             seed=seed + r if spec.seed is None else spec.seed)
       with open(collect_file, "w") as f:
         json.dump(stats, f)
     with open(collect_file) as f:
       stats = json.load(f)
     built = build.build_user(episodes, data_dir)
-    mixture.append({"name": f"dagger{r}", "path": built["path"], "weight": float(dagger_weight)})
+    weights = dict(spec.reweight)
+    unknown = set(weights) - {m["name"] for m in mixture}
+    if unknown:
+      raise ValueError(f"round {r}: reweight names {sorted(unknown)}, not in the mixture "
+                       f"{[m['name'] for m in mixture]}")
+    mixture = [{**m, "weight": float(weights.get(m["name"], m["weight"]))} for m in mixture]
+    mixture += [dict(m) for m in spec.add]
+    mixture.append({"name": f"dagger{r}", "path": built["path"], "weight": float(spec.weight or auto_weight)})
     cfg = copy.deepcopy(config)
     cfg.input.mixture = [dict(m) for m in mixture]
     cfg.init_from = prev
-    cfg.train.steps = int(round_steps)
-    cfg.opt.warmup_steps = min(int(cfg.opt.warmup_steps), max(1, int(round_steps) // 10))
+    cfg.train.steps = int(spec.steps)
+    cfg.opt.warmup_steps = min(int(cfg.opt.warmup_steps), max(1, int(spec.steps) // 10))
     _train(cfg, run)
     if r not in done:
       row = {"round": r, "run": run, "beta": stats["beta"], "collect": stats,
