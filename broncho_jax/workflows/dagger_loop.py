@@ -76,6 +76,21 @@ class Round:
   seed: int | None = None
 
 
+def _check_schedule(names: list[str], schedule: list[Round]) -> None:
+  """Every name a round reweighs is in the mixture by then (the config's, earlier rounds' additions and
+  recordings dagger1..dagger{r-1}); an added name is new."""
+  names = list(names)
+  for r, spec in enumerate(schedule, start=1):
+    unknown = sorted({n for n, _ in spec.reweight} - set(names))
+    if unknown:
+      raise ValueError(f"round {r}: reweight names {unknown}, not in the mixture by then ({names})")
+    for m in spec.add:
+      if m["name"] in names:
+        raise ValueError(f"round {r}: adds {m['name']!r}, already in the mixture")
+      names.append(m["name"])
+    names.append(f"dagger{r}")
+
+
 def uniform_rounds(rounds: int, trees: list[int], round_steps: int, *, beta: float = 0.5, beta_decay: float = 0.5,
                    max_steps: int = 300, dagger_weight: float = 0.0) -> list[Round]:
   """The command line's schedule: the same trees every round, beta_r = beta * decay^(r-1)."""
@@ -97,6 +112,7 @@ def iterate_schedule(config, workdir: str, schedule: list[Round], *, data_dir: s
   """Round 0 (the config's own run), then each round of `schedule` in turn; returns the log (`dagger.json`)."""
   from broncho_jax.workflows import dagger
   from data_pipeline import build
+  _check_schedule([m["name"] for m in config.input.mixture], schedule)   # before hours of flying and training
   os.makedirs(workdir, exist_ok=True)
   log_path = os.path.join(workdir, "dagger.json")
   log = {"rounds": []}
@@ -134,10 +150,6 @@ def iterate_schedule(config, workdir: str, schedule: list[Round], *, data_dir: s
       stats = json.load(f)
     built = build.build_user(episodes, data_dir)
     weights = dict(spec.reweight)
-    unknown = set(weights) - {m["name"] for m in mixture}
-    if unknown:
-      raise ValueError(f"round {r}: reweight names {sorted(unknown)}, not in the mixture "
-                       f"{[m['name'] for m in mixture]}")
     mixture = [{**m, "weight": float(weights.get(m["name"], m["weight"]))} for m in mixture]
     mixture += [dict(m) for m in spec.add]
     mixture.append({"name": f"dagger{r}", "path": built["path"], "weight": float(spec.weight or auto_weight)})

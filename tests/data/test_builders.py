@@ -14,7 +14,7 @@ import pytest
 
 from broncho_jax import actions as A
 from broncho_jax import cli
-from broncho_jax.formats import recorded
+from broncho_jax.formats import episode, recorded
 from data_pipeline import build, corpus, generate, schema, tfds_io
 
 SCALE = 0.003
@@ -146,6 +146,24 @@ def test_corrupt_shard_names_file_and_episode(built, tmp_path):
     f.truncate(os.path.getsize(path) // 2)
   with pytest.raises(ValueError, match=r"shard_00000\.npz: unreadable shard"):
     build.load_shard(path)
+
+
+def test_a_shard_stores_each_goal_view_once_and_gives_every_step_its_own_back(tmp_path):
+  # Goals repeat in runs (a subgoal's view holds for many steps) and may come back later (a relabel returns
+  # to an earlier subgoal): stored once each, in first-seen order, every step must still load its own view.
+  rng = np.random.default_rng(3)
+  views = rng.integers(0, 256, (4, 64, 85, 3), dtype=np.uint8)
+  which = np.asarray([2, 2, 0, 0, 0, 3, 2, 1, 1, 3])
+  ep = episode.make_episode(rng.integers(0, 256, (10, 64, 85, 3), dtype=np.uint8), views[which],
+                            np.zeros(10, np.int64))
+  path = str(tmp_path / "shard_00000.npz")
+  build.save_shard(path, [ep])
+  with np.load(path, allow_pickle=False) as z:
+    stored = z["e00000/observation/goal#unique"]
+  np.testing.assert_array_equal(stored, views[[2, 0, 3, 1]])
+  (back,) = build.load_shard(path)
+  np.testing.assert_array_equal(back["observation/goal"], views[which])
+  np.testing.assert_array_equal(back["observation/image"], ep["observation/image"])
 
 
 def test_user_recordings_become_the_same_dataset(built, tmp_path):

@@ -10,6 +10,7 @@ import os
 
 import jax
 import numpy as np
+import pytest
 from flax import nnx
 
 from broncho_jax import configs
@@ -56,3 +57,39 @@ def test_one_round_flies_aggregates_and_fine_tunes_from_the_last_round(small_tre
   again = dagger_loop.iterate(config, work, rounds=1, trees=[1], round_steps=2, data_dir=data, beta=0.4,
                               max_steps=30, eval_targets=None)
   assert calls == [] and [r["round"] for r in again["rounds"]] == [0, 1]
+
+
+def test_a_schedule_sets_each_rounds_trees_and_beta_adds_corpora_and_reweighs_older_rounds(small_tree, tmp_path,
+                                                                                             monkeypatch):
+  # The reference recipe's shape (experiments/reference.py): a later round flies other trees at its own beta,
+  # brings in a corpus (the branch pairs) and weighs the older rounds' recordings down.
+  work, data = str(tmp_path / "loop"), str(tmp_path / "data")
+  make_tiny_run(os.path.join(work, "round0"))
+  config = configs.load_config("experiments/reactive.py:tiny,fusion=late")
+  config.input.mixture = [{"name": "base", "path": "/not/built", "weight": 0.0}]
+  config.evals = {}
+  calls = []
+
+  def collect(run, out, trees, *, beta, max_steps, seed):
+    calls.append((os.path.basename(run), list(trees), beta, max_steps, seed))
+    rec = dagger.DaggerRecorder(policies.trained_policy(run), out, "small", ["RB4"], beta, seed)
+    results = closed_loop.run_trials(small_tree, ["RB4"], rec, max_steps=max_steps)
+    return {"out": out, "trials": len(results), "agent_success": 0, "steps": rec.close(), "beta": beta}
+
+  monkeypatch.setattr(dagger, "collect", collect)
+  bad = [dagger_loop.Round((1,), 0.3, 2, 20), dagger_loop.Round((2,), 0.1, 2, 20, reweight=(("dagger9", 1.0),))]
+  first = [dagger_loop.Round((1,), 0.3, 2, 20, weight=6.0)]
+  log = dagger_loop.iterate_schedule(config, work, first, data_dir=data)
+  round1 = restore.read_config(log["final"]).input.mixture
+  extra = {"name": "pairs", "path": round1[-1]["path"], "weight": 5.0}   # any built dataset stands in
+  schedule = first + [dagger_loop.Round((2, 3), 0.1, 2, 25, weight=8.0, add=(extra,),
+                                        reweight=(("dagger1", 4.0),), seed=7)]
+  with pytest.raises(ValueError, match=r"round 2: reweight names \['dagger9'\], not in the mixture"):
+    dagger_loop.iterate_schedule(config, str(tmp_path / "other"), bad, data_dir=data)
+  assert not os.path.exists(tmp_path / "other")           # refused before anything was trained or flown
+  log = dagger_loop.iterate_schedule(config, work, schedule, data_dir=data)
+  assert calls[0] == ("round0", [1], 0.3, 20, 1)          # seed: the loop's seed + the round number
+  assert calls[-1] == ("round1", [2, 3], 0.1, 25, 7)      # round 2: its own trees, beta, flight length, seed
+  mix = restore.read_config(log["final"]).input.mixture
+  assert [(m["name"], m["weight"]) for m in mix] == [("base", 0.0), ("dagger1", 4.0), ("pairs", 5.0),
+                                                      ("dagger2", 8.0)]
