@@ -127,6 +127,14 @@ class World:
   plans: dict[str, planner.Plan]
   carina: np.ndarray
   views: dict = dataclasses.field(default_factory=dict)
+  env: env_lib.EnvConfig = env_lib.EnvConfig()   # the config the plans were made with
+
+  def batched_env(self) -> env_lib.BatchedEnv:
+    """A `BatchedEnv` of this tree and config that flies these plans instead of planning every target again
+    (the padded scene plans exactly as the env's own: tests/sim/test_oracle_env.py checks it)."""
+    env = env_lib.BatchedEnv(self.tree, self.env)
+    env.single.adopt_plans(self.plans)
+    return env
 
 
 @functools.lru_cache(maxsize=8)
@@ -144,7 +152,7 @@ def world(species: str, seed: int, env: env_lib.EnvConfig = env_lib.EnvConfig())
       continue
   if not plans:
     raise RuntimeError(f"no target of tree {tree.tree_id} is reachable")
-  return World(tree, scene, plans, np.asarray(tree.root.end, np.float32))
+  return World(tree, scene, plans, np.asarray(tree.root.end, np.float32), env=env)
 
 
 def _species(domain: str) -> str:

@@ -50,6 +50,11 @@ class BronchoEnv:
     self.plan: planner.Plan | None = None
 
   # --- planning ----------------------------------------------------------------------------------------
+  def adopt_plans(self, plans: dict[str, planner.Plan]) -> None:
+    """Takes plans made elsewhere for this tree and config (data_pipeline.generate.world's), so they are not
+    made again: planning 17 targets costs ~8 s, as much as a short flight to all of them."""
+    self._plans.update(plans)
+
   def plan_for(self, target: str, terminal_branch: int | None = None) -> planner.Plan:
     if target not in self._plans:
       if terminal_branch is None:

@@ -92,7 +92,8 @@ def collect(run: str, out_root: str, tree_seeds: list[int], *, beta: float = 0.0
     rec = DaggerRecorder(agent, out_root, w.tree.tree_id, targets, beta, seed * 1000 + k)
     try:
       results = closed_loop.run_trials(w.tree, targets, rec, max_steps=max_steps, seed=seed + k,
-                                       start_offset_mm=start_offset_mm, start_tilt_deg=start_tilt_deg)
+                                       start_offset_mm=start_offset_mm, start_tilt_deg=start_tilt_deg,
+                                       env=w.batched_env())
     finally:
       steps += rec.close()
     trials += len(results)

@@ -11,6 +11,10 @@ aggregates; each round's weight defaults to the expert corpus's total weight, so
 states are not drowned by the corpus's own), and fine-tunes from round r-1's weights (`init_from`) with a
 fresh schedule of `round_steps`.
 
+The command line's rounds are uniform (the same trees, beta halving); `iterate_schedule` takes one `Round` per
+round instead (its trees, beta, steps, flight length, the weight of its recordings, corpora that join, older
+entries reweighed): `broncho reference` runs the reference agent's schedule (experiments/reference.py).
+
 Closed-loop figures per round go to `W/dagger.json`: the flights of the collection itself (training trees, the
 mixed policy) and, with `--eval-targets`, the round's agent alone on the held-out phantom (seed 1000), greedy,
 as `broncho eval` flies it. The loop resumes: a round whose training run is complete and whose row is in
@@ -40,7 +44,8 @@ def _heldout_flights(run: str, targets: list[str], max_steps: int, seed: int) ->
   w = generate.world("human", airway_gen.HELDOUT_PHANTOM_SEED)
   wanted = [t for t in (targets or sorted(w.plans)) if t in w.plans]
   policy, history = policies.greedy_policy(run)
-  results = closed_loop.run_trials(w.tree, wanted, policy, history=history, max_steps=max_steps, seed=seed)
+  results = closed_loop.run_trials(w.tree, wanted, policy, history=history, max_steps=max_steps, seed=seed,
+                                   env=w.batched_env())
   s = closed_loop.summarize(results)
   return {k: s[k] for k in ("trials", "success", "wrong_branch", "mean_generation", "sd_generation",
                             "mean_actions", "targets", "max_generation")}

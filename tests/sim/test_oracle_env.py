@@ -179,3 +179,26 @@ def test_missed_switches_leave_overshoot_states_labelled_switch(small_tree):
   i = int(np.flatnonzero(missed)[0])
   assert label[i + 1] == Action.SWITCH
   assert f.summary(env_lib.EnvConfig())["reached"] == 1
+
+
+def test_a_worlds_env_flies_its_plans_without_planning_again(small_tree, monkeypatch):
+  # generate.world plans on the scene padded to SCENE_ROWS; an env plans on its own unpadded scene. The plans
+  # must agree exactly for a world's env to fly the world's plans instead of making them a second time.
+  from data_pipeline import generate
+  padded = scene_from_tree(small_tree, bucket=generate.SCENE_ROWS)
+  branches = airway_gen.plan_target_branches(small_tree, ("LB10",))
+  plans = {t: planner.make_plan(small_tree, padded, t, branches[t]) for t in branches}
+  own = env_lib.BronchoEnv(small_tree)
+  for t, p in plans.items():
+    q = own.plan_for(t)
+    for field in ("subgoal_positions", "subgoal_rotations", "subgoal_s", "preop_actions"):
+      np.testing.assert_array_equal(getattr(p, field), getattr(q, field), err_msg=f"{t}: {field}")
+  w = generate.World(small_tree, padded, plans, np.asarray(small_tree.root.end, np.float32))
+
+  def no_planning(*a, **k):
+    raise AssertionError("the env planned a target the world had planned")
+
+  monkeypatch.setattr(planner, "make_plan", no_planning)
+  env = w.batched_env()
+  env.reset(["LB10"])
+  assert env.plans[0] is plans["LB10"]
