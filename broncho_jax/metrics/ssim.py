@@ -189,6 +189,21 @@ def ssim_matrix(a_NxHxWxC: jax.Array, b_MxHxWxC: jax.Array, *, data_range: float
   return jax.lax.map(row, ma)
 
 
+def image_moments(images_NxHxWxC: jax.Array, *, sigma: float = 1.5, win_size: int = 11) -> _Moments:
+  """Each image's own filtered statistics, batched: computed once, reused by every `ssim_column` call."""
+  x = jax.vmap(_as_hwc)(images_NxHxWxC)
+  _check_size(x.shape[1:], win_size)
+  return jax.vmap(functools.partial(_moments, sigma=sigma))(x)
+
+
+def ssim_column(moments: _Moments, j: jax.Array, *, data_range: float = 1.0, sigma: float = 1.5,
+                win_size: int = 11) -> jax.Array:
+  """SSIM of every image against image `j` of the same batch, from `image_moments`: column j of
+  `ssim_matrix(images, images)` at one filter pass per image (the cross term) instead of three."""
+  one = jax.tree.map(lambda m: jax.lax.dynamic_index_in_dim(m, j, axis=0, keepdims=False), moments)
+  return jax.vmap(lambda m: _crop_mean(_ssim_map_from_moments(m, one, data_range, sigma), win_size))(moments)
+
+
 def best_pair(a_NxHxWxC: jax.Array, b_MxHxWxC: jax.Array, **kwargs) -> tuple[jax.Array, jax.Array, jax.Array]:
   """The highest-SSIM pair: (ssim, i, j), e.g. the best final frame against the target view(s)."""
   m = ssim_matrix(a_NxHxWxC, b_MxHxWxC, **kwargs)

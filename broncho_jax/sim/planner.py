@@ -175,14 +175,16 @@ def _subgoal_indices(scene: Scene, positions, rotations, s, acts, pos0, rot0, cf
                                     keys, style="virtual")
     # Only SSIMs to the last keyframe are read, so one column per keyframe (view 0 is the start view), not
     # the whole (C+1)^2 matrix: the pairs are the costly part (a Gaussian filter each), 3.6 s for 160 views.
-    to_last = np.asarray(_ssim_to_view(views, 0))
+    # Each view's own statistics are filtered once for all columns (a third of the filtering per column).
+    moments = _view_moments(views)
+    to_last = np.asarray(_ssim_to_view(moments, 0))
     for k, i in enumerate(cand, start=1):
       gap = s[i] - last_s
       if gap >= cfg.subgoal_spacing_mm and (to_last[k] < cfg.keyframe_ssim or 0 < cfg.max_subgoal_spacing_mm <= gap):
         idx.append(int(i))
         last_s = s[i]
         if k < m - 1:
-          to_last = np.asarray(_ssim_to_view(views, k))
+          to_last = np.asarray(_ssim_to_view(moments, k))
   else:
     for i in cand:
       if s[i] - last_s >= cfg.subgoal_spacing_mm:
@@ -194,10 +196,16 @@ def _subgoal_indices(scene: Scene, positions, rotations, s, acts, pos0, rot0, cf
 
 
 @jax.jit
-def _ssim_to_view(views: jax.Array, j: jax.Array) -> jax.Array:
+def _view_moments(views: jax.Array):
+  from broncho_jax.metrics.ssim import image_moments  # local: planning-only
+  return image_moments(views)
+
+
+@jax.jit
+def _ssim_to_view(moments, j: jax.Array) -> jax.Array:
   """SSIM of every view against view `j`: column j of `ssim_matrix(views, views)`, the same pairs."""
-  from broncho_jax.metrics.ssim import ssim_matrix  # local: planning-only
-  return ssim_matrix(views, jax.lax.dynamic_slice_in_dim(views, j, 1, axis=0))[:, 0]
+  from broncho_jax.metrics.ssim import ssim_column  # local: planning-only
+  return ssim_column(moments, j)
 
 
 def make_plan(tree: AirwayTree, scene: Scene, target: str, terminal_branch: int, cfg: PlanConfig = PlanConfig(),

@@ -7,7 +7,8 @@ from hypothesis import given, settings, strategies as st
 from scipy import ndimage
 from skimage.metrics import structural_similarity
 
-from broncho_jax.metrics.ssim import best_pair, gaussian_filter_hw, ssim, ssim_batch, ssim_map, ssim_matrix
+from broncho_jax.metrics.ssim import (best_pair, gaussian_filter_hw, image_moments, ssim, ssim_batch, ssim_column,
+                                      ssim_map, ssim_matrix)
 
 TOL = 1e-4
 
@@ -97,6 +98,18 @@ def test_batch_and_matrix_agree_with_single_calls():
   best, i, j = best_pair(a, b)
   assert (int(i), int(j)) == np.unravel_index(np.argmax(single), single.shape)
   assert abs(float(best) - single.max()) < 1e-6
+
+
+def test_a_column_from_cached_moments_matches_skimage():
+  # The planner's keyframe test: every view against view j, each view's own statistics filtered once.
+  rng = np.random.default_rng(2)
+  views = np.stack([_structured(rng, (64, 85, 3)) for _ in range(3)] +
+                   [np.clip(_structured(rng, (64, 85, 3)) * 0.5 + 0.3, 0, 1).astype(np.float32)])
+  moments = jax.jit(image_moments)(views)
+  column = jax.jit(ssim_column)
+  for j in range(len(views)):
+    want = [_reference(views[i], views[j]) for i in range(len(views))]
+    np.testing.assert_allclose(np.asarray(column(moments, j)), want, atol=TOL)
 
 
 def test_jit_traced_data_range_and_errors():
