@@ -75,6 +75,7 @@ def _dedup_rows(value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     index[t] = k
   return value[np.asarray(first, np.int64)], index
 
+
 def save_shard(path: str, episodes: list[dict[str, Any]]) -> None:
   """Atomically writes episodes (numpy arrays + string metadata) as one uncompressed .npz."""
   arrays: dict[str, np.ndarray] = {"__episodes": np.asarray(len(episodes)),

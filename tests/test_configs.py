@@ -27,6 +27,7 @@ SPECS += [f"critic_quality.py:{v}" for v in ("small", "tiny")] + ["critic_qualit
 SPECS += [f"ablation_data_scaling.py:{arm},synthetic=/syn,untranslated=/raw"
           for arm in ("manual", "synthetic", "exvivo", "untranslated")]
 SPECS += [f"hierarchy_curve.py:{v}" for v in ("small", "quick", "tiny")]
+SPECS += ["reference.py:cpu", "reference.py:tiny_cpu,data_dir=/d"]
 
 
 def test_spec_list_covers_every_experiment_file():

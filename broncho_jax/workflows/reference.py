@@ -5,8 +5,10 @@
 Builds the recipe's datasets, trains round 0, runs its DAgger schedule (`dagger_loop.iterate_schedule`) and
 exports the last round. Every stage's wall time goes to `W/reference.json` as it ends, with the total, so the
 issue's "trained from scratch in at most 2 hours" is read off the run itself. A rerun resumes: a built dataset
-is reused (the build's own check), a finished round is skipped (the loop's), an existing bundle is kept. The
-times of a resumed stage are those of the run that did it; `total_s` adds up the stages as they were timed.
+is reused (the build's own check), a finished round is skipped (the loop's), an existing bundle is kept. A
+stage recorded once keeps its time; one cut short is timed again from where it resumed (the loop's rows in
+`dagger.json` keep each finished round's own time), so `total_s` is the honest figure only for a run that went
+through without a stop.
 """
 from __future__ import annotations
 
