@@ -81,7 +81,7 @@ class Round:
   seed: int | None = None
 
 
-def _check_schedule(names: list[str], schedule: list[Round]) -> None:
+def check_schedule(names: list[str], schedule: list[Round]) -> None:
   """Every name a round reweighs is in the mixture by then (the config's, earlier rounds' additions and
   recordings dagger1..dagger{r-1}); an added name is new."""
   names = list(names)
@@ -117,7 +117,7 @@ def iterate_schedule(config, workdir: str, schedule: list[Round], *, data_dir: s
   """Round 0 (the config's own run), then each round of `schedule` in turn; returns the log (`dagger.json`)."""
   from broncho_jax.workflows import dagger
   from data_pipeline import build
-  _check_schedule([m["name"] for m in config.input.mixture], schedule)   # before hours of flying and training
+  check_schedule([m["name"] for m in config.input.mixture], schedule)   # before hours of flying and training
   os.makedirs(workdir, exist_ok=True)
   log_path = os.path.join(workdir, "dagger.json")
   log = {"rounds": []}

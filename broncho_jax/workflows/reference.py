@@ -20,13 +20,15 @@ import time
 from broncho_jax.workflows import dagger_loop
 
 
+_ROUND_KEYS = {"trees", "beta", "steps", "max_steps", "weight", "add", "reweight", "seed"}
+
+
 def _schedule(config) -> list[dagger_loop.Round]:
   rounds = []
   for k, r in enumerate(config.rounds, start=1):
-    known = {"trees", "beta", "steps", "max_steps", "weight", "add", "reweight", "seed"}
-    extra = set(r) - known
+    extra = set(r) - _ROUND_KEYS
     if extra:
-      raise ValueError(f"config rounds[{k - 1}]: unknown keys {sorted(extra)} (known: {sorted(known)})")
+      raise ValueError(f"config rounds[{k - 1}]: unknown keys {sorted(extra)} (known: {sorted(_ROUND_KEYS)})")
     rounds.append(dagger_loop.Round(
         trees=tuple(int(t) for t in r["trees"]), beta=float(r["beta"]), steps=int(r["steps"]),
         max_steps=int(r.get("max_steps", 300)), weight=float(r.get("weight", 0.0)),
@@ -64,7 +66,8 @@ def run(config, workdir: str, *, out: str | None) -> dict:
   data_dir = str(config.data_dir)
   os.makedirs(workdir, exist_ok=True)
   log = _Log(os.path.join(workdir, "reference.json"))
-  schedule = _schedule(config)   # a bad schedule fails before an hour of data building
+  schedule = _schedule(config)   # a bad schedule fails before twenty minutes of data building
+  dagger_loop.check_schedule([m["name"] for m in config.agent.input.mixture], schedule)
   for b in config.builds:
     name = f"build:{b['dataset']}@{b['scale']}"
     t0 = time.time()

@@ -63,3 +63,13 @@ def test_a_round_with_an_unknown_key_fails_before_any_build(tmp_path, monkeypatc
   with pytest.raises(ValueError, match=r"rounds\[1\]: unknown keys \['betta'\]"):
     reference.run(config, str(tmp_path / "ref"), out=None)
   assert calls == []
+
+
+def test_a_round_reweighing_a_recording_not_made_yet_fails_before_any_build(tmp_path, monkeypatch):
+  calls = []
+  _stand_ins(monkeypatch, calls)
+  config = configs.load_config(f"experiments/reference.py:tiny_cpu,data_dir={tmp_path}")
+  config.rounds[1]["reweight"] = {"dagger3": 1.0}   # round 2 cannot reweigh round 3's recordings
+  with pytest.raises(ValueError, match=r"round 2: reweight names \['dagger3'\]"):
+    reference.run(config, str(tmp_path / "ref"), out=None)
+  assert calls == []
