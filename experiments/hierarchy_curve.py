@@ -7,7 +7,7 @@ Controllable reactive agents (eval/controllable.py) fly the held-out phantom (hu
 random errors at rates 0.1-0.5 and left/right mirrored at bifurcations, each flown by the agent alone, the
 paper's hierarchy and ours (eval/curve.py). `small` is sized to finish within 20 minutes on a 2-core CPU:
 five targets across both lungs and all five lobes, 300 steps (the expert needs 119-178 to the phantom's
-targets), random 0.1-0.5 and mirrored 1.0, two seeds of the errors' draws. `quick` is a third of it. `tiny`
+targets), random 0.1-0.5 and mirrored 1.0, four seeds of the errors' draws. `quick` is a third of it. `tiny`
 is the test's: one target, one rate, a few steps.
 """
 import ml_collections
@@ -46,10 +46,11 @@ def get_config(arg=None):
   c.errors = [ml_collections.ConfigDict({"kind": k, "rates": list(r)}) for k, r in v["errors"]]
   c.methods = ["reactive", "paper", "ours"]
   c.rank = 2              # the expert's label sits 2nd on an erroneous cycle: inside preop's top-3
-  # Two seeds of the errors' random draws (small): n = 10 flights per row. With one (n = 5) the ordering of
-  # two methods hung on a single flight (random 0.2: paper 2/5 vs reactive 3/5). Seeds 0 and 1 took 1,266 s
-  # under a load of ~6 beside two other jobs, 294 s on tree 2000 with the machine nearly idle (one seed: 252 s).
-  c.seeds = [0, 1] if variant == "small" else [0]
+  # Four seeds of the errors' random draws (small): n = 20 flights per row. With one (n = 5) the ordering of
+  # two methods hung on a single flight (random 0.2: paper 2/5 vs reactive 3/5), and with two (n = 10) on two.
+  # Seeds 0-3 took 279 s on an idle machine with a cold XLA cache (seeds 0-1: 1,266 s under a load of ~6 beside
+  # two other jobs, 294 s on tree 2000 nearly idle), well inside the issue's 20 minutes.
+  c.seeds = [0, 1, 2, 3] if variant == "small" else [0]
   c.max_steps = int(v["max_steps"])
   # XLA's persistent compilation cache (eval/curve.py): a rerun skips the compiles. "" turns it off (tiny, the
   # test's, leaves no files behind).
