@@ -12,6 +12,7 @@ through without a stop.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -20,21 +21,21 @@ import time
 from broncho_jax.workflows import dagger_loop
 
 
-_ROUND_KEYS = {"trees", "beta", "steps", "max_steps", "weight", "add", "reweight", "seed"}
-
-
 def _schedule(config) -> list[dagger_loop.Round]:
+  """`config.rounds` (plain dicts in the config) as `dagger_loop.Round`s; a key left out takes Round's default."""
+  known = {f.name for f in dataclasses.fields(dagger_loop.Round)}
   rounds = []
-  for k, r in enumerate(config.rounds, start=1):
-    extra = set(r) - _ROUND_KEYS
+  for k, r in enumerate(config.rounds):
+    extra = set(r) - known
     if extra:
-      raise ValueError(f"config rounds[{k - 1}]: unknown keys {sorted(extra)} (known: {sorted(_ROUND_KEYS)})")
-    rounds.append(dagger_loop.Round(
-        trees=tuple(int(t) for t in r["trees"]), beta=float(r["beta"]), steps=int(r["steps"]),
-        max_steps=int(r.get("max_steps", 300)), weight=float(r.get("weight", 0.0)),
-        add=tuple(dict(m) for m in r.get("add", ())),
-        reweight=tuple((str(n), float(w)) for n, w in dict(r.get("reweight", {})).items()),
-        seed=None if r.get("seed") is None else int(r["seed"])))
+      raise ValueError(f"config rounds[{k}]: unknown keys {sorted(extra)} (known: {sorted(known)})")
+    r = dict(r)
+    r["trees"] = tuple(int(t) for t in r["trees"])
+    if "add" in r:
+      r["add"] = tuple(dict(m) for m in r["add"])
+    if "reweight" in r:
+      r["reweight"] = tuple((str(n), float(w)) for n, w in dict(r["reweight"]).items())
+    rounds.append(dagger_loop.Round(**r))
   return rounds
 
 
