@@ -18,6 +18,7 @@ cancels to noise) and applied in the activations' dtype. With float32 activation
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -108,16 +109,78 @@ def conv_im2col(x: jax.Array, kernel: jax.Array, stride: int,
   the padded input side by side on the channel axis ((i, j, c) order, the kernel's reshaped to (k*k*cin, cout)).
 
   Why: XLA:CPU's convolution is slow at few channels (3-96 here: the `cpu` variant's encoder); a dot of
-  (N*ho*wo, k*k*cin) by (k*k*cin, cout) goes to the fast matmul path, and autodiff of slices and a concat is
-  pads and adds. Equal to lax.conv_general_dilated (values and gradients: tests/models/test_conv_encoder.py).
+  (N*ho*wo, k*k*cin) by (k*k*cin, cout) goes to the fast matmul path. Its gradient is written by hand
+  (`_conv_im2col_bwd`): autodiff of the k*k strided slices scatters them back with one select per tap over the
+  whole input, and of the `cpu` encoder's train step that, with the patch concatenation, was a quarter
+  (profiled). Equal to lax.conv_general_dilated (values and gradients: tests/models/test_conv_encoder.py).
   """
-  kh, kw, cin, cout = kernel.shape
-  xp = jnp.pad(x, ((0, 0), tuple(pads[0]), tuple(pads[1]), (0, 0)))
-  n, h, w, _ = xp.shape
-  ho, wo = (h - kh) // stride + 1, (w - kw) // stride + 1
-  cols = [jax.lax.slice(xp, (0, i, j, 0), (n, i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, cin),
-                        (1, stride, stride, 1)) for i in range(kh) for j in range(kw)]
-  return matmul(jnp.concatenate(cols, axis=-1), kernel.reshape(kh * kw * cin, cout))
+  pads = (tuple(int(p) for p in pads[0]), tuple(int(p) for p in pads[1]))
+  return _conv_im2col(x, kernel, int(stride), pads)
+
+
+def _patches(x: jax.Array, k: int, stride: int, pads) -> jax.Array:
+  """(N, ho, wo, k*k*cin) windows of the padded input, (i, j, c) order. A stride of at least k is a reshape
+  (each window is the corner of its own stride x stride block, windows never overlap), not k*k slices."""
+  xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
+  n, h, w, c = xp.shape
+  ho, wo = (h - k) // stride + 1, (w - k) // stride + 1
+  if stride >= k:
+    xp = jnp.pad(xp, ((0, 0), (0, max(ho * stride - h, 0)), (0, max(wo * stride - w, 0)), (0, 0)))
+    blocks = xp[:, :ho * stride, :wo * stride].reshape(n, ho, stride, wo, stride, c)[:, :, :k, :, :k]
+    return blocks.transpose(0, 1, 3, 2, 4, 5).reshape(n, ho, wo, k * k * c)
+  cols = [jax.lax.slice(xp, (0, i, j, 0), (n, i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, c),
+                        (1, stride, stride, 1)) for i in range(k) for j in range(k)]
+  return jnp.concatenate(cols, axis=-1)
+
+
+def _col2im(dpatch: jax.Array, k: int, stride: int, pads, hw: tuple[int, int]) -> jax.Array:
+  """The input gradient from the patches' (N, ho, wo, k, k, cin), by output phase: padded row u = s*o + i
+  gets tap i of window o, so the rows u = a (mod s) sum the taps i = a + s*q shifted by q. Each phase is a
+  few shifted adds of whole slabs, and the s*s phase maps interleave into the padded input (one transpose)."""
+  n, ho, wo, _, _, c = dpatch.shape
+  extra = (k - 1) // stride   # the largest shift q
+  phases = []
+  for a in range(stride):
+    row = []
+    for b in range(stride):
+      z = jnp.zeros((n, ho + extra, wo + extra, c), dpatch.dtype)
+      for i in range(a, k, stride):
+        for j in range(b, k, stride):
+          qi, qj = (i - a) // stride, (j - b) // stride
+          z = z + jnp.pad(dpatch[:, :, :, i, j], ((0, 0), (qi, extra - qi), (qj, extra - qj), (0, 0)))
+      row.append(z)
+    phases.append(jnp.stack(row, axis=3))                          # (N, H', W', s_b, c)
+  full = jnp.stack(phases, axis=2).reshape(n, (ho + extra) * stride, (wo + extra) * stride, c)
+  hp, wp = hw[0] + sum(pads[0]), hw[1] + sum(pads[1])
+  full = jnp.pad(full, ((0, 0), (0, max(hp - full.shape[1], 0)), (0, max(wp - full.shape[2], 0)), (0, 0)))
+  return full[:, pads[0][0]:pads[0][0] + hw[0], pads[1][0]:pads[1][0] + hw[1]]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _conv_im2col(x, kernel, stride, pads):
+  k, _, cin, cout = kernel.shape
+  return matmul(_patches(x, k, stride, pads), kernel.reshape(k * k * cin, cout))
+
+
+def _conv_im2col_fwd(x, kernel, stride, pads):
+  k, _, cin, cout = kernel.shape
+  patches = _patches(x, k, stride, pads)
+  return matmul(patches, kernel.reshape(k * k * cin, cout)), (patches, kernel, x.shape[1:3])
+
+
+def _conv_im2col_bwd(stride, pads, res, dy):
+  patches, kernel, hw = res
+  k, _, cin, cout = kernel.shape
+  n, ho, wo, kk = patches.shape
+  dy = dy.astype(patches.dtype)
+  dkernel = jax.lax.dot_general(patches.reshape(-1, kk), dy.reshape(-1, cout), (((0,), (0,)), ((), ())),
+                                preferred_element_type=jnp.float32)
+  dpatch = jax.lax.dot_general(dy, kernel.astype(dy.dtype).reshape(kk, cout), (((3,), (1,)), ((), ())))
+  dx = _col2im(dpatch.reshape(n, ho, wo, k, k, cin), k, stride, pads, hw)
+  return dx, dkernel.reshape(kernel.shape).astype(kernel.dtype)
+
+
+_conv_im2col.defvjp(_conv_im2col_fwd, _conv_im2col_bwd)
 
 
 def quantize_int8(w: jax.Array, transposed: bool) -> tuple[jax.Array, jax.Array]:

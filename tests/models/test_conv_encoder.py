@@ -75,7 +75,8 @@ def test_cpu_variant_stream_step_equals_full_forward_with_batchnorm_folded():
   assert_input_dependent(seen, atol=1e-4)
 
 
-@pytest.mark.parametrize("stride,hw,cin", [(1, (7, 9), 3), (2, (9, 12), 5), (4, (17, 22), 6)])
+@pytest.mark.parametrize("stride,hw,cin", [(1, (7, 9), 3), (2, (9, 12), 5), (2, (16, 22), 4), (3, (10, 13), 2),
+                                           (4, (17, 22), 6), (4, (64, 85), 3), (5, (11, 9), 2)])
 def test_im2col_conv_equals_lax_conv_values_and_gradients(stride, hw, cin):
   from broncho_jax.models.efficientnet import same_pads
   from broncho_jax.models.layers import conv_im2col
