@@ -119,15 +119,12 @@ def conv_im2col(x: jax.Array, kernel: jax.Array, stride: int,
 
 
 def _patches(x: jax.Array, k: int, stride: int, pads) -> jax.Array:
-  """(N, ho, wo, k*k*cin) windows of the padded input, (i, j, c) order. A stride of at least k is a reshape
-  (each window is the corner of its own stride x stride block, windows never overlap), not k*k slices."""
+  """(N, ho, wo, k*k*cin): the k*k strided windows of the padded input side by side, (i, j, c) order. (A
+  reshape into stride x stride blocks, possible where stride >= k, was slower in the `cpu` train step: XLA's
+  transpose of 3- or 6-channel blocks.)"""
   xp = jnp.pad(x, ((0, 0), pads[0], pads[1], (0, 0)))
   n, h, w, c = xp.shape
   ho, wo = (h - k) // stride + 1, (w - k) // stride + 1
-  if stride >= k:
-    xp = jnp.pad(xp, ((0, 0), (0, max(ho * stride - h, 0)), (0, max(wo * stride - w, 0)), (0, 0)))
-    blocks = xp[:, :ho * stride, :wo * stride].reshape(n, ho, stride, wo, stride, c)[:, :, :k, :, :k]
-    return blocks.transpose(0, 1, 3, 2, 4, 5).reshape(n, ho, wo, k * k * c)
   cols = [jax.lax.slice(xp, (0, i, j, 0), (n, i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, c),
                         (1, stride, stride, 1)) for i in range(k) for j in range(k)]
   return jnp.concatenate(cols, axis=-1)
