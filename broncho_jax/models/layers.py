@@ -115,7 +115,7 @@ def conv_im2col(x: jax.Array, kernel: jax.Array, stride: int,
   (profiled). Equal to lax.conv_general_dilated (values and gradients: tests/models/test_conv_encoder.py).
   """
   pads = (tuple(int(p) for p in pads[0]), tuple(int(p) for p in pads[1]))
-  return _conv_im2col(x, kernel, int(stride), pads)
+  return _conv_im2col(x, kernel, int(stride), pads, tuple(x.shape[1:3]))
 
 
 def _patches(x: jax.Array, k: int, stride: int, pads) -> jax.Array:
@@ -153,20 +153,20 @@ def _col2im(dpatch: jax.Array, k: int, stride: int, pads, hw: tuple[int, int]) -
   return full[:, pads[0][0]:pads[0][0] + hw[0], pads[1][0]:pads[1][0] + hw[1]]
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def _conv_im2col(x, kernel, stride, pads):
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_im2col(x, kernel, stride, pads, hw):
   k, _, cin, cout = kernel.shape
   return matmul(_patches(x, k, stride, pads), kernel.reshape(k * k * cin, cout))
 
 
-def _conv_im2col_fwd(x, kernel, stride, pads):
+def _conv_im2col_fwd(x, kernel, stride, pads, hw):
   k, _, cin, cout = kernel.shape
   patches = _patches(x, k, stride, pads)
-  return matmul(patches, kernel.reshape(k * k * cin, cout)), (patches, kernel, x.shape[1:3])
+  return matmul(patches, kernel.reshape(k * k * cin, cout)), (patches, kernel)
 
 
-def _conv_im2col_bwd(stride, pads, res, dy):
-  patches, kernel, hw = res
+def _conv_im2col_bwd(stride, pads, hw, res, dy):
+  patches, kernel = res
   k, _, cin, cout = kernel.shape
   n, ho, wo, kk = patches.shape
   dy = dy.astype(patches.dtype)
