@@ -7,12 +7,14 @@ Stages (broncho_jax/workflows/reference.py runs them in order, each resumed if i
 2. round 0: behaviour cloning of `agent` (experiments/reactive.py's `cpu` variant) on the corpora;
 3. the DAgger rounds of `rounds`: the last round's agent flies training phantoms, the expert labels what it
    saw, the recordings join the mixture, and the agent is fine-tuned from its last weights. Rounds 1-2 fly
-   trees 1-6 (those of the corpora); rounds 3-4 fly trees nobody trained on, and round 3 adds the
-   branch-contrast pairs (one frame with each child's subgoal, labels that differ);
+   trees 1-6 (those of the corpora); rounds 3-4 fly trees nobody trained on;
 4. the export of the last round to `--out`.
 
 These are the stages and numbers of the README's hand-run recipe (round 4 of it is the committed bundle), with
-the branch-choice benchmark built once at 500 pairs. Variant `tiny_cpu` is the same pipeline at test scale.
+the branch-choice benchmark built once at 500 pairs, and one change, measured (README, "the one command"): the
+branch-contrast pairs (one frame with each child's subgoal, labels that differ) are in the mixture from round
+0, not added at round 3, so the agents that fly the DAgger rounds already read their goal at bifurcations.
+Variant `tiny_cpu` is the same pipeline at test scale.
 """
 from __future__ import annotations
 
@@ -45,8 +47,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
   c.agent = reactive.get_config(f"{variant},data_dir={data_dir},corpus=phantoms_dense@{dense}+phantoms_relabel@"
                                 f"{relabel},bench_scale={bench},branches=1,branches_scale={branches}")
   c.agent.train.steps = 4 if tiny else 10000
-  pair_entry = {"name": "phantoms_branches", "path": dataset_path("demos_phantoms_branches", pairs, data_dir),
-                "weight": 5.0}
+  c.agent.input.mixture = list(c.agent.input.mixture) + [
+      {"name": "phantoms_branches", "path": dataset_path("demos_phantoms_branches", pairs, data_dir), "weight": 5.0}]
   # Each round: trees flown, beta (chance per step of executing the expert's action), fine-tuning steps,
   # steps per flight, the weight of its recordings, entries joining the mixture, new weights of older ones.
   # Rounds 3-4 fly new anatomy (trees 13-32: no corpus holds them) and weigh their recordings above the
@@ -57,7 +59,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
       {"trees": [1, 2, 3, 4, 5, 6], "beta": 0.3, "steps": steps[0], "max_steps": flight[0], "weight": 6.0},
       {"trees": [1, 2, 3, 4, 5, 6], "beta": 0.15, "steps": steps[1], "max_steps": flight[1], "weight": 6.0},
       {"trees": list(range(13, 25)), "beta": 0.3, "steps": steps[2], "max_steps": flight[2], "weight": 8.0,
-       "add": [pair_entry], "reweight": {"dagger1": 4.0, "dagger2": 4.0}},
+       "reweight": {"dagger1": 4.0, "dagger2": 4.0}},
       {"trees": list(range(25, 33)), "beta": 0.2, "steps": steps[3], "max_steps": flight[3], "weight": 8.0},
   ]
   # Held-out phantom flights after every round (dagger.json's closed-loop figures): "" all 17 targets,

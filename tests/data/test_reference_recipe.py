@@ -45,10 +45,12 @@ def test_the_recipe_runs_its_stages_in_order_times_them_and_resumes(tmp_path, mo
   assert calls[-1] == ("export", "round4", out)
   assert set(log["stages"]) == {f"build:{b['dataset']}@{b['scale']}" for b in config.builds} | {"dagger", "export"}
   assert log["total_s"] == pytest.approx(sum(s["seconds"] for s in log["stages"].values()), abs=0.2)
-  assert json.load(open(os.path.join(work, "reference.json"))) == log
-  # The corpus the rounds train on is the one the builds wrote: round 0's mixture and round 3's pairs.
-  assert config.agent.input.mixture[0]["path"].startswith(str(tmp_path / "data"))
-  assert config.rounds[2]["add"][0]["path"].startswith(str(tmp_path / "data"))
+  with open(os.path.join(work, "reference.json")) as f:
+    assert json.load(f) == log
+  # The corpus the rounds train on is the one the builds wrote: round 0's mixture, the branch pairs included.
+  mixture = {m["name"]: m["path"] for m in config.agent.input.mixture}
+  assert set(mixture) == {"phantoms_dense", "phantoms_relabel", "phantoms_branches"}
+  assert all(path.startswith(str(tmp_path / "data")) for path in mixture.values())
 
   calls.clear()   # a rerun: builds are asked again (each reuses its dataset), the loop and the export are done
   again = reference.run(config, work, out=out)
