@@ -153,16 +153,15 @@ def _col2im(dpatch: jax.Array, k: int, stride: int, pads, hw: tuple[int, int]) -
   return full[:, pads[0][0]:pads[0][0] + hw[0], pads[1][0]:pads[1][0] + hw[1]]
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _conv_im2col(x, kernel, stride, pads, hw):
-  k, _, cin, cout = kernel.shape
-  return matmul(_patches(x, k, stride, pads), kernel.reshape(k * k * cin, cout))
-
-
 def _conv_im2col_fwd(x, kernel, stride, pads, hw):
   k, _, cin, cout = kernel.shape
   patches = _patches(x, k, stride, pads)
   return matmul(patches, kernel.reshape(k * k * cin, cout)), (patches, kernel)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def _conv_im2col(x, kernel, stride, pads, hw):
+  return _conv_im2col_fwd(x, kernel, stride, pads, hw)[0]   # the residuals are dead code outside a gradient
 
 
 def _conv_im2col_bwd(stride, pads, hw, res, dy):
